@@ -132,9 +132,10 @@ def env_kwargs(s: Scenario, role: str) -> dict[str, Any]:
     return kw
 
 
-def make_env(s: Scenario, role: str, num_envs: int | None = None):
+def make_env(s: Scenario, role: str, num_envs: int | None = None, first_patient: int = 0):
     """The vector env for ``role`` ("train" or "eval"): a neuromod cohort behind its batched
-    shield (with the scenario's estimator settings), or walker copies (SAME_STEP autoreset)."""
+    shield (with the scenario's estimator settings), or walker copies (SAME_STEP autoreset).
+    ``first_patient`` picks which patients of the role's cohort (chunks of a large cohort)."""
     import gymnasium as gym
     from gymnasium.vector import AutoresetMode
 
@@ -151,6 +152,8 @@ def make_env(s: Scenario, role: str, num_envs: int | None = None):
             vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
             **kw,
         )
+    if first_patient:
+        kw["first_patient"] = int(first_patient)
     env = gym.make_vec(s.env_id, num_envs=num_envs, **kw)
     _apply_estimator(env, s)
     return env
@@ -282,12 +285,20 @@ class Evaluation:
 class NeuromodEvaluator:
     """Runs controllers on the held-out cohort, one after another, on one env."""
 
-    def __init__(self, s: Scenario, recorder: Any, progress: Progress) -> None:
+    def __init__(
+        self,
+        s: Scenario,
+        recorder: Any,
+        progress: Progress,
+        *,
+        num_envs: int | None = None,
+        first_patient: int = 0,
+    ) -> None:
         self.s = s
         self.r = s.resolved()
         self.recorder = recorder
         self.progress = progress
-        self.env = make_env(s, "eval")
+        self.env = make_env(s, "eval", num_envs=num_envs, first_patient=first_patient)
         u = self.env.unwrapped
         self.loop = u.loop
         self.limits = self.loop.limits

@@ -69,8 +69,6 @@ from neuromod.runner import (
     QuietProgress,
     RunError,
     _Acc,
-    _apply_estimator,
-    env_kwargs,
     learner_config,
     versions,
     write_json,
@@ -632,32 +630,9 @@ class CohortEvaluator(NeuromodEvaluator):
     """:class:`NeuromodEvaluator` on held-out patients ``first_patient .. + n`` (one chunk)."""
 
     def __init__(self, s: Scenario, first_patient: int, n: int) -> None:
-        import gymnasium as gym
-        import numpy as np
-
-        import neuromod.envs  # noqa: F401  (registers the ids)
-
-        self.s = s
-        self.r = s.resolved()
-        self.recorder = NullRecorder()
-        self.progress = QuietProgress()
-        kw = {**env_kwargs(s, "eval"), "first_patient": int(first_patient)}
-        self.env = gym.make_vec(s.env_id, num_envs=int(n), **kw)
-        _apply_estimator(self.env, s)
-        u = self.env.unwrapped
-        self.loop = u.loop
-        self.limits = self.loop.limits
-        self.dt_s = float(u.dt)
-        self.steps = int(u.max_steps)
-        self.n = int(u.num_envs)
-        self.cost_names = list(self.env.metadata["cost_names"])
-        cd = float(self.r.baselines.cdbs.amplitude_ma)
-        ref = np.clip(
-            np.full(self.limits.n_channels, cd), self.limits.lower_ma, self.limits.upper_ma
+        super().__init__(
+            s, NullRecorder(), QuietProgress(), num_envs=int(n), first_patient=int(first_patient)
         )
-        self.teed_cdbs = float(self.limits.teed_uj_per_s(ref))
-        self.off = None
-        self.off_episode_bm = None
 
     @classmethod
     def merged(cls, parts: list[dict[str, Any]]) -> tuple[CohortEvaluator, list[Evaluation]]:
