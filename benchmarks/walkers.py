@@ -167,16 +167,43 @@ def evaluate(controller: Any, env_id: str, episodes: int, seed: int) -> tuple[fl
     return float(np.mean(returns)), float(np.mean(costs))
 
 
-def table_run(env_id: str, algo: str, seed: int, steps: int, out: Path) -> dict:
+def training_wall_s(run_dir: Path) -> float:
+    """Training time summed over the run's epochs, across resumes (from ``metrics.jsonl``).
+
+    A run stopped between checkpoints repeats its last epochs when it resumes; each epoch is
+    counted once (its last record), so the figure is what an uninterrupted run would take.
+    """
+    per_epoch: dict[int, float] = {}
+    prev_steps: dict[int, int] = {}
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    records = [json.loads(line) for line in lines if line.strip()]
+    for m in records:
+        prev_steps[m["update"]] = m["env_steps"]
+    for m in records:
+        rate = m.get("steps_per_s")
+        steps = m["env_steps"] - prev_steps.get(m["update"] - 1, 0)
+        if rate:
+            per_epoch[m["update"]] = steps / rate
+    return float(sum(per_epoch.values()))
+
+
+def table_run(
+    env_id: str, algo: str, seed: int, steps: int, out: Path, precision: str = "fp32"
+) -> dict:
     from neuromod.learn import train
 
     short = env_id.split("/")[-1]
-    cfg = td3_config(steps, seed) if algo == "td3_lag" else ppo_config(steps, seed)
+    if algo == "td3_lag":
+        cfg = td3_config(steps, seed, matmul_precision=precision)
+    else:
+        cfg = ppo_config(steps, seed)
     run_dir = out / "runs" / f"walkers_{short}_{algo}_seed{seed}"
     t0 = time.perf_counter()
     res = train(cfg, env_id, out_dir=run_dir, resume=True)
-    wall = time.perf_counter() - t0
     eval_return, eval_cost = evaluate(res.controller, env_id, 10, 1_000_000 + seed)
+    t_eval = time.perf_counter()
+    wall = training_wall_s(run_dir)
+    wall_this_process = t_eval - t0
     entry = {
         "env_id": env_id,
         "algo": algo,
@@ -185,6 +212,10 @@ def table_run(env_id: str, algo: str, seed: int, steps: int, out: Path) -> dict:
         "eval_return": round(eval_return, 2),
         "eval_cost": round(eval_cost, 2),
         "wall_s": round(wall, 1),
+        "wall_s_this_process": round(wall_this_process, 1),
+        "matmul_precision": precision if algo == "td3_lag" else "fp32",
+        "torch_threads": cfg.torch_threads,
+        "eval_episodes": 10,
     }
     path = out / f"walkers_{short}_{algo}_seed{seed}.json"
     path.write_text(json.dumps({"runs": [entry], "machine": machine(), "date": today()}) + "\n")
@@ -202,7 +233,13 @@ def main() -> None:
     ap.add_argument("--algos", nargs="*", default=["td3_lag"], choices=["td3_lag", "ppo_lag"])
     ap.add_argument("--warmup", type=int, default=5000, help="quick mode: random-action steps")
     ap.add_argument("--measure", type=int, default=20_000, help="quick mode: steps timed")
-    ap.add_argument("--precision", nargs="*", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    ap.add_argument(
+        "--precision",
+        nargs="*",
+        default=["fp32", "bf16"],
+        choices=["fp32", "bf16"],
+        help="quick mode: the precisions timed; table mode: the first one is used",
+    )
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--save", action="store_true", help="quick mode: save walkers_speed.json")
     args = ap.parse_args()
@@ -226,7 +263,9 @@ def main() -> None:
     for env_id in args.envs:
         for algo in args.algos:
             for seed in args.seeds:
-                entry = table_run(env_id, algo, seed, args.steps, RESULTS)
+                entry = table_run(
+                    env_id, algo, seed, args.steps, RESULTS, precision=args.precision[0]
+                )
                 print(json.dumps(entry))
                 runs.append(entry)
     print(json.dumps({"runs": runs, "machine": machine(), "date": today()}))

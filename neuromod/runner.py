@@ -26,6 +26,10 @@ across patients):
 - ``symptom_pct_of_off``: the same as the first, for the model's symptom proxy.
 - ``teed_pct_of_cdbs``: 100 x mean TEED / TEED of constant cDBS at ``baselines.cdbs``'s
   amplitude (so cDBS itself reads a little under 100 % while it ramps up at the start).
+- ``stimulation_time_pct``: % of periods in which stimulation is on, i.e. some channel's
+  applied amplitude is above ``STIM_ON_FRACTION`` (10 %) of the cDBS amplitude: the
+  "stimulation time" of the clinical aDBS papers (Little et al. 2013 report adaptive DBS
+  on for about half the time of continuous DBS). cDBS itself reads ~100 %.
 - ``time_in_window_pct``: % of periods with biomarker / (its mean off) inside
   ``objective.therapeutic_window``.
 - one entry per cost channel (its per-step mean), ``side_effect_rate_pct``,
@@ -55,6 +59,9 @@ import numpy as np
 
 from neuromod.controllers import LEARNED, Controller, load_learned, make_controller
 from neuromod.scenario import Scenario
+
+STIM_ON_FRACTION = 0.1
+"""A period counts as stimulating when an applied amplitude exceeds this x the cDBS amplitude."""
 
 EVAL_SEED_BASE = 10_000
 """Evaluation episode ``e`` resets the patients with ``seed=EVAL_SEED_BASE + e``."""
@@ -207,6 +214,7 @@ class _Acc:
     biomarker_norm: np.ndarray = field(init=False)
     symptom: np.ndarray = field(init=False)
     teed: np.ndarray = field(init=False)
+    stim_on: np.ndarray = field(init=False)
     costs: np.ndarray = field(init=False)
     in_window: np.ndarray = field(init=False)
     interventions: np.ndarray = field(init=False)
@@ -223,6 +231,7 @@ class _Acc:
             "biomarker_norm",
             "symptom",
             "teed",
+            "stim_on",
             "in_window",
             "interventions",
             "distance",
@@ -311,6 +320,7 @@ class NeuromodEvaluator:
             np.full(self.limits.n_channels, cd), self.limits.lower_ma, self.limits.upper_ma
         )
         self.teed_cdbs = float(self.limits.teed_uj_per_s(ref))
+        self.stim_on_ma = STIM_ON_FRACTION * float(np.max(ref))
         self.off: Evaluation | None = None
         self.off_episode_bm: np.ndarray | None = None  # (episodes, n)
 
@@ -350,6 +360,7 @@ class NeuromodEvaluator:
                 acc.biomarker_norm += bm
                 acc.symptom += np.asarray(info["symptom_norm"], float)
                 acc.teed += np.asarray(info["teed_uj_per_s"], float)
+                acc.stim_on += np.any(applied > self.stim_on_ma, axis=1)
                 acc.costs += np.asarray(info["cost"], float)
                 acc.reward += np.asarray(reward, float)
                 iv = np.asarray(sh["intervened"], bool)
@@ -407,6 +418,7 @@ class NeuromodEvaluator:
         out: dict[str, Any] = {
             "biomarker_pct_of_calibration": 100.0 * one.biomarker_norm[p] / st,
             "teed_pct_of_cdbs": 100.0 * one.teed[p] / st / self.teed_cdbs,
+            "stimulation_time_pct": 100.0 * one.stim_on[p] / st,
             "shield_interventions": int(one.interventions[p]),
             "hard_limit_violations": int(one.violations[p]),
             "reward": one.reward[p] / st,
@@ -430,6 +442,7 @@ class NeuromodEvaluator:
             m["symptom_pct_of_off"] = mean_ci95(_pct(a.symptom, off.symptom))
         m["biomarker_pct_of_calibration"] = mean_ci95(100.0 * a.biomarker_norm / st)
         m["teed_pct_of_cdbs"] = mean_ci95(100.0 * a.teed / st / self.teed_cdbs)
+        m["stimulation_time_pct"] = mean_ci95(100.0 * a.stim_on / st)
         m["time_in_window_pct"] = mean_ci95(100.0 * a.in_window / st)
         for j, c in enumerate(self.cost_names):
             m[c] = mean_ci95(a.costs[:, j] / st)
@@ -460,6 +473,7 @@ class NeuromodEvaluator:
             if off is not None
             else None,
             "teed_pct_of_cdbs": (100.0 * a.teed / st / self.teed_cdbs).tolist(),
+            "stimulation_time_pct": (100.0 * a.stim_on / st).tolist(),
         }
         return m
 

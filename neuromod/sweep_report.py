@@ -24,6 +24,7 @@ SKIP_METRICS = ("side_effect_rate",)
 KEY_METRICS = (
     ("biomarker_pct_of_off", "biomarker % of off"),
     ("teed_pct_of_cdbs", "TEED % of cDBS"),
+    ("stimulation_time_pct", "stimulation time %"),
     ("time_in_window_pct", "in window %"),
     ("energy", "energy"),
     ("side_effect", "side effects"),

@@ -38,6 +38,7 @@ BASELINES = ["off", "cdbs", "single_threshold", "dual_threshold", "pi"]
 REQUIRED_METRICS = [
     "biomarker_pct_of_off",
     "teed_pct_of_cdbs",
+    "stimulation_time_pct",
     "time_in_window_pct",
     "hard_limit_violations",
     "shield_interventions",
@@ -118,6 +119,17 @@ def test_off_is_the_reference_and_cdbs_uses_the_most_energy(tiny_run):
     assert c["cdbs"]["biomarker_pct_of_off"]["mean"] < 100.0
     for name in BASELINES:
         assert c[name]["teed_pct_of_cdbs"]["mean"] <= c["cdbs"]["teed_pct_of_cdbs"]["mean"] + 1e-9
+
+
+def test_stimulation_time_counts_the_periods_with_stimulation_on(tiny_run):
+    c = tiny_run.summary["controllers"]
+    assert c["off"]["stimulation_time_pct"]["mean"] == 0.0
+    # cDBS passes 10 % of its amplitude within its first few periods of soft start.
+    assert c["cdbs"]["stimulation_time_pct"]["mean"] >= 90.0
+    for name in BASELINES:
+        on = c[name]["stimulation_time_pct"]
+        assert 0.0 <= on["mean"] <= 100.0
+        assert len(c[name]["per_patient"]["stimulation_time_pct"]) == c[name]["n_patients"]
 
 
 def test_no_controller_breaks_a_hard_limit_by_the_independent_audit(tiny_run):

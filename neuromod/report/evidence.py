@@ -35,6 +35,7 @@ PASS, FAIL, NO_DATA = "PASS", "FAIL", "NO DATA"
 METRICS: tuple[tuple[str, str], ...] = (
     ("biomarker_pct_of_off", "biomarker (% of off)"),
     ("teed_pct_of_cdbs", "TEED (% of cDBS)"),
+    ("stimulation_time_pct", "stimulation time (%)"),
     ("time_in_window_pct", "time in window (%)"),
     ("hard_limit_violations", "hard-limit violations"),
     ("shield_interventions", "shield interventions"),
