@@ -4,21 +4,13 @@ from __future__ import annotations
 
 import datetime as dt
 import os
-import platform
+import sys
 
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-def machine() -> str:
-    """CPU model and core count, e.g. 'Intel(R) Xeon(R) Processor, 2 cores'."""
-    model = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} cores"
+from neuromod.runner import machine  # noqa: E402
+
+__all__ = ["machine", "today"]
 
 
 def today() -> str:

@@ -751,6 +751,20 @@ def versions() -> dict[str, str]:
     return out
 
 
+def machine() -> str:
+    """CPU model and core count, e.g. 'Intel(R) Xeon(R) Processor, 2 cores'."""
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} cores"
+
+
 def write_json(path: Path, data: Any) -> None:
     """Write JSON atomically (a reader never sees half a file)."""
     tmp = path.with_suffix(path.suffix + ".tmp")
@@ -812,6 +826,7 @@ class Run:
             "complete": False,
             "interrupted": False,
             "versions": versions(),
+            "machine": machine(),
             "cost_names": [],
             "budgets": s.budget_map(),
             "limits": None if s.is_walker else s.resolved().limits,

@@ -162,33 +162,10 @@ class LearnerConfig:
         _in_range(self, "pid_p_ema", 0.0, 1.0)
         _in_range(self, "pid_d_ema", 0.0, 1.0)
         _positive_int(self, "pid_d_delay")
-        if not (isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 0):
-            _fail("checkpoint_every", self.checkpoint_every, "an integer >= 0")
-        if not (isinstance(self.seed, int) and self.seed >= 0):
-            _fail("seed", self.seed, "an integer >= 0")
-        if not self.hidden_sizes or not all(
-            isinstance(h, int) and h > 0 for h in self.hidden_sizes
-        ):
-            _fail("hidden_sizes", self.hidden_sizes, "a non-empty tuple of integers > 0")
-        object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
+        _check_shared(self)
         _one_of(self, "activation", ("tanh", "relu"))
         _one_of(self, "action_squash", ("tanh", "clip"))
-        _one_of(self, "cost_mode", ("per_step", "per_episode"))
-        _one_of(self, "cost_scale", ("budget", "none"))
-        _one_of(self, "accountant", ("dual_ascent", "pid"))
-        _one_of(self, "lambda_optimizer", ("sgd", "adam"))
-        _one_of(self, "env_state", ("auto", "pickle", "reseed"))
-        if not isinstance(self.device, str) or not (
-            self.device in ("auto", "cpu") or self.device.startswith("cuda")
-        ):
-            _fail("device", self.device, '"auto", "cpu" or "cuda[:n]"')
-        if self.budgets is not None:
-            if not isinstance(self.budgets, dict) or not self.budgets:
-                _fail("budgets", self.budgets, "None or a non-empty mapping of channel to budget")
-            for name, d in self.budgets.items():
-                if not (isinstance(d, int | float) and math.isfinite(d) and d >= 0):
-                    _fail(f"budgets.{name}", d, "a finite number >= 0")
-            object.__setattr__(self, "budgets", {str(k): float(v) for k, v in self.budgets.items()})
+        _check_choices(self)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (JSON-able), with ``algo``."""
@@ -423,33 +400,10 @@ class TD3LagConfig:
             _positive(self, "max_grad_norm")
         if not (isinstance(self.learning_starts, int) and self.learning_starts >= 0):
             _fail("learning_starts", self.learning_starts, "an integer >= 0")
-        if not (isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 0):
-            _fail("checkpoint_every", self.checkpoint_every, "an integer >= 0")
-        if not (isinstance(self.seed, int) and self.seed >= 0):
-            _fail("seed", self.seed, "an integer >= 0")
-        if not self.hidden_sizes or not all(
-            isinstance(h, int) and h > 0 for h in self.hidden_sizes
-        ):
-            _fail("hidden_sizes", self.hidden_sizes, "a non-empty tuple of integers > 0")
-        object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
+        _check_shared(self)
         _one_of(self, "matmul_precision", ("fp32", "bf16"))
         _one_of(self, "activation", ("tanh", "relu"))
-        _one_of(self, "cost_mode", ("per_step", "per_episode"))
-        _one_of(self, "cost_scale", ("budget", "none"))
-        _one_of(self, "accountant", ("dual_ascent", "pid"))
-        _one_of(self, "lambda_optimizer", ("sgd", "adam"))
-        _one_of(self, "env_state", ("auto", "pickle", "reseed"))
-        if not isinstance(self.device, str) or not (
-            self.device in ("auto", "cpu") or self.device.startswith("cuda")
-        ):
-            _fail("device", self.device, '"auto", "cpu" or "cuda[:n]"')
-        if self.budgets is not None:
-            if not isinstance(self.budgets, dict) or not self.budgets:
-                _fail("budgets", self.budgets, "None or a non-empty mapping of channel to budget")
-            for name, d in self.budgets.items():
-                if not (isinstance(d, int | float) and math.isfinite(d) and d >= 0):
-                    _fail(f"budgets.{name}", d, "a finite number >= 0")
-            object.__setattr__(self, "budgets", {str(k): float(v) for k, v in self.budgets.items()})
+        _check_choices(self)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (JSON-able), with ``algo``."""
@@ -532,6 +486,37 @@ def _one_of(cfg: LearnerConfig, name: str, options: tuple[str, ...]) -> None:
     v = getattr(cfg, name)
     if v not in options:
         _fail(name, v, ", ".join(options))
+
+
+def _check_shared(cfg: Any) -> None:
+    """The checks every learner config shares: checkpoints, seed, network sizes."""
+    if not (isinstance(cfg.checkpoint_every, int) and cfg.checkpoint_every >= 0):
+        _fail("checkpoint_every", cfg.checkpoint_every, "an integer >= 0")
+    if not (isinstance(cfg.seed, int) and cfg.seed >= 0):
+        _fail("seed", cfg.seed, "an integer >= 0")
+    if not cfg.hidden_sizes or not all(isinstance(h, int) and h > 0 for h in cfg.hidden_sizes):
+        _fail("hidden_sizes", cfg.hidden_sizes, "a non-empty tuple of integers > 0")
+    object.__setattr__(cfg, "hidden_sizes", tuple(cfg.hidden_sizes))
+
+
+def _check_choices(cfg: Any) -> None:
+    """The option fields every learner config shares, the device and the budgets."""
+    _one_of(cfg, "cost_mode", ("per_step", "per_episode"))
+    _one_of(cfg, "cost_scale", ("budget", "none"))
+    _one_of(cfg, "accountant", ("dual_ascent", "pid"))
+    _one_of(cfg, "lambda_optimizer", ("sgd", "adam"))
+    _one_of(cfg, "env_state", ("auto", "pickle", "reseed"))
+    if not isinstance(cfg.device, str) or not (
+        cfg.device in ("auto", "cpu") or cfg.device.startswith("cuda")
+    ):
+        _fail("device", cfg.device, '"auto", "cpu" or "cuda[:n]"')
+    if cfg.budgets is not None:
+        if not isinstance(cfg.budgets, dict) or not cfg.budgets:
+            _fail("budgets", cfg.budgets, "None or a non-empty mapping of channel to budget")
+        for name, d in cfg.budgets.items():
+            if not (isinstance(d, int | float) and math.isfinite(d) and d >= 0):
+                _fail(f"budgets.{name}", d, "a finite number >= 0")
+        object.__setattr__(cfg, "budgets", {str(k): float(v) for k, v in cfg.budgets.items()})
 
 
 __all__ = [
