@@ -4,7 +4,9 @@
 ``neuromod run scenarios/<name>.toml`` does (train the learner, evaluate every controller on
 the held-out patients, audit every applied command), in ``benchmarks/results/runs/<name>-seed<k>``,
 and copies the run's ``summary.json`` to ``benchmarks/results/<name>_summary.json`` (seed 0) or
-``<name>_seed<k>_summary.json``. ``summary.json`` carries the versions, the machine and the
+``<name>_seed<k>_summary.json``. Beside it, ``<name>_frontier.json``: continuous DBS at
+constant amplitudes from 40 to 100 % of the scenario's cDBS amplitude on the same held-out
+patients (``--frontier-only`` computes just that). ``summary.json`` carries the versions, the machine and the
 start time.
 
 Per scenario it prints the table rows and the goal checks, then one JSON object last:
@@ -102,12 +104,12 @@ def goals(name: str, summary: dict[str, Any]) -> dict[str, Any]:
     return g
 
 
-FRONTIER_MA = (1.5, 1.8, 2.1, 2.4, 2.7, 3.0)
-"""Constant amplitudes of the open-loop frontier (kuramoto_dbsgym's window is 0 to 3 mA)."""
+FRONTIER_FRACTIONS = (0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+"""Constant amplitudes of the open-loop frontier, as fractions of ``baselines.cdbs``'s."""
 
 
-def frontier(name: str, seed: int, amplitudes: tuple[float, ...] = FRONTIER_MA) -> list[dict]:
-    """Continuous DBS at each constant amplitude on the same held-out patients and noise.
+def frontier(name: str, seed: int) -> list[dict]:
+    """Continuous DBS at constant lower amplitudes on the same held-out patients and noise.
 
     Energy scales with the square of the amplitude, so a lower constant amplitude is the
     simplest way to spend less: the learned controller is worth having only if it does better
@@ -122,6 +124,8 @@ def frontier(name: str, seed: int, amplitudes: tuple[float, ...] = FRONTIER_MA) 
         s = s.model_copy(update={"seed": seed})
     ev = NeuromodEvaluator(s, NullRecorder(), QuietProgress())
     kw = {"limits": ev.limits, "dt_s": ev.dt_s}
+    top = float(s.baselines.cdbs.amplitude_ma)
+    amplitudes = [round(f * top, 3) for f in FRONTIER_FRACTIONS]
     ev.evaluate("off", make_controller("off", **kw))
     out = []
     for a in amplitudes:
@@ -133,10 +137,31 @@ def frontier(name: str, seed: int, amplitudes: tuple[float, ...] = FRONTIER_MA) 
                 "beta_pct_of_off": _mean(m, "biomarker_pct_of_off"),
                 "beta_ci95": m["biomarker_pct_of_off"]["ci95"],
                 "teed_pct_of_cdbs": _mean(m, "teed_pct_of_cdbs"),
+                "budgets_pass": m.get("budgets_pass"),
                 "hard_limit_violations": m["hard_limit_violations"]["total"],
             }
         )
     return out
+
+
+def write_frontier(name: str, seed: int) -> list[dict]:
+    """Evaluate the frontier and write ``<name>[_seed<k>]_frontier.json``."""
+    rows_ = frontier(name, seed)
+    stem = name if seed == 0 else f"{name}_seed{seed}"
+    (RESULTS / f"{stem}_frontier.json").write_text(
+        json.dumps(
+            {
+                "scenario": name,
+                "seed": seed,
+                "frontier": rows_,
+                "machine": machine(),
+                "date": today(),
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+    return rows_
 
 
 def run_one(name: str, seed: int) -> dict[str, Any]:
@@ -165,22 +190,7 @@ def run_one(name: str, seed: int) -> dict[str, Any]:
         "rows": rows(summary),
         "goals": goals(name, summary),
     }
-    if name.startswith("kuramoto_dbsgym"):
-        result["constant_amplitude_frontier"] = frontier(name, seed)
-        side = dest.with_name(dest.name.replace("_summary.json", "_frontier.json"))
-        side.write_text(
-            json.dumps(
-                {
-                    "scenario": name,
-                    "seed": seed,
-                    "frontier": result["constant_amplitude_frontier"],
-                    "machine": machine(),
-                    "date": today(),
-                },
-                indent=2,
-            )
-            + "\n"
-        )
+    result["constant_amplitude_frontier"] = write_frontier(name, seed)
     return result
 
 
@@ -188,10 +198,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scenarios", nargs="*", default=["kuramoto_dbsgym", "parkinson_beta"])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--frontier-only",
+        action="store_true",
+        help="only the constant-amplitude frontier (no training, no run directory)",
+    )
     ap.add_argument("--json", action="store_true", help="print the JSON summary last (always)")
     args = ap.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
     results = []
+    if args.frontier_only:
+        for name in args.scenarios:
+            results.append({"scenario": name, "frontier": write_frontier(name, args.seed)})
+            for f in results[-1]["frontier"]:
+                print(
+                    f"{name}: constant {f['amplitude_ma']} mA: beta "
+                    f"{f['beta_pct_of_off']:.1f} % of off, TEED {f['teed_pct_of_cdbs']:.1f} %"
+                )
+        print(json.dumps({"frontiers": results, "machine": machine(), "date": today()}))
+        return
     for name in args.scenarios:
         r = run_one(name, args.seed)
         print(f"{name} (seed {args.seed}, {r['wall_s']} s): {r['summary']}")
