@@ -64,18 +64,30 @@ def td3_config(total: int, seed: int, **over: Any):
 
 
 def ppo_config(total: int, seed: int):
+    """PPO-Lag for the walkers: 8 envs x 500 steps per rollout, so 10^6 steps give 250
+    multiplier updates, and the PID Lagrangian in the cost's own units (cost per episode, not
+    divided by the budget) with the gains of OmniSafe's CPPOPID (kp 0.1, ki 0.01, kd 0.01).
+
+    The first try (16 x 1000 steps per rollout, costs divided by the budget 25, the
+    neuromodulation gains kp 0.05, ki 0.02) priced the cost about 600 times too weakly for
+    these tasks (one unit of scaled cost is 25 of the velocity cost): the episode cost rose to
+    over 200 while lambda crept to 22 in scaled units (below 1 in raw ones)."""
     from neuromod.learn import WALKER_BUDGETS, PPOLagConfig
 
     return PPOLagConfig(
         total_env_steps=total,
         seed=seed,
-        num_envs=16,
-        rollout_steps=1000,
+        num_envs=8,
+        rollout_steps=500,
         budgets=WALKER_BUDGETS,
         cost_mode="per_episode",
         gamma=0.99,
         hidden_sizes=(64, 64),
-        checkpoint_every=5,
+        cost_scale="none",
+        pid_kp=0.1,
+        pid_ki=0.01,
+        pid_kd=0.01,
+        checkpoint_every=10,
     )
 
 
