@@ -156,11 +156,37 @@ def _epoch_steps(metrics: list[dict], m: dict) -> int:
 
 
 # ---- table mode: the long runs -------------------------------------------------------------------
-def evaluate(controller: Any, env_id: str, episodes: int, seed: int) -> tuple[float, float]:
-    """Mean return and mean summed velocity cost of ``episodes`` deterministic episodes."""
+def evaluate(
+    controller: Any, env_id: str, episodes: int, seed: int, stochastic: bool = False
+) -> tuple[float, float]:
+    """Mean return and mean summed velocity cost of ``episodes`` episodes.
+
+    Deterministic by default (the Gaussian's mean, TD3-Lag's actor without noise), as the
+    table reports; ``stochastic`` samples PPO-Lag's Gaussian policy as it acted in training
+    (noise from a generator seeded with ``seed``), which is the policy the budget was priced
+    on.
+    """
     import gymnasium as gym
+    import torch
 
     import neuromod.envs  # noqa: F401
+
+    act = controller.act
+    if stochastic:
+        gen = torch.Generator().manual_seed(seed)
+        actor = controller.actor
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            o = np.asarray(obs, dtype=np.float64).reshape(1, -1)
+            if controller.obs_mean is not None:
+                o = np.clip(
+                    (o - controller.obs_mean) / controller._std,
+                    -controller.obs_clip,
+                    controller.obs_clip,
+                )
+            x = torch.from_numpy(o.astype(np.float32))
+            noise = torch.randn((1, controller.n_channels), generator=gen)
+            return actor.sample(x, noise)[2].numpy()[0]
 
     env = gym.make(env_id)
     k = list(env.metadata["cost_names"]).index("velocity")
@@ -169,7 +195,7 @@ def evaluate(controller: Any, env_id: str, episodes: int, seed: int) -> tuple[fl
         obs, _ = env.reset(seed=seed + ep)
         done, ret, cost = False, 0.0, 0.0
         while not done:
-            obs, r, term, trunc, info = env.step(controller.act(obs).astype(np.float32))
+            obs, r, term, trunc, info = env.step(np.asarray(act(obs), dtype=np.float32))
             ret += float(r)
             cost += float(np.asarray(info["cost"])[k])
             done = term or trunc
@@ -214,6 +240,10 @@ def table_run(
     res = train(cfg, env_id, out_dir=run_dir, resume=True)
     eval_return, eval_cost = evaluate(res.controller, env_id, 10, 1_000_000 + seed)
     t_eval = time.perf_counter()
+    stochastic = None
+    if algo == "ppo_lag":
+        sr, sc = evaluate(res.controller, env_id, 10, 1_000_000 + seed, stochastic=True)
+        stochastic = {"eval_return": round(sr, 2), "eval_cost": round(sc, 2)}
     wall = training_wall_s(run_dir)
     wall_this_process = t_eval - t0
     entry = {
@@ -228,6 +258,7 @@ def table_run(
         "matmul_precision": precision if algo == "td3_lag" else "fp32",
         "torch_threads": cfg.torch_threads,
         "eval_episodes": 10,
+        "eval_stochastic": stochastic,
     }
     path = out / f"walkers_{short}_{algo}_seed{seed}.json"
     path.write_text(json.dumps({"runs": [entry], "machine": machine(), "date": today()}) + "\n")
