@@ -63,22 +63,28 @@ def td3_config(total: int, seed: int, **over: Any):
     return TD3LagConfig(**kw)
 
 
-def ppo_config(total: int, seed: int):
-    """PPO-Lag for the walkers: 8 envs x 500 steps per rollout, so 10^6 steps give 250
-    multiplier updates, and the PID Lagrangian in the cost's own units (cost per episode, not
+def ppo_config(total: int, seed: int, env_id: str = WALKER2D):
+    """PPO-Lag for the walkers: 8 envs x one time limit per rollout (1000 steps; 1600 for
+    BipedalWalker), so rollouts hold whole episodes (each env is
+    reseeded at every rollout, and a per-episode cost counts only episodes that end inside
+    one; 500-step rollouts left every surviving episode unpriced), 125 multiplier updates in
+    10^6 steps, and the PID Lagrangian in the cost's own units (cost per episode, not
     divided by the budget) with the gains of OmniSafe's CPPOPID (kp 0.1, ki 0.01, kd 0.01).
 
     The first try (16 x 1000 steps per rollout, costs divided by the budget 25, the
     neuromodulation gains kp 0.05, ki 0.02) priced the cost about 600 times too weakly for
     these tasks (one unit of scaled cost is 25 of the velocity cost): the episode cost rose to
     over 200 while lambda crept to 22 in scaled units (below 1 in raw ones)."""
+    import gymnasium as gym
+
+    import neuromod.envs  # noqa: F401
     from neuromod.learn import WALKER_BUDGETS, PPOLagConfig
 
     return PPOLagConfig(
         total_env_steps=total,
         seed=seed,
         num_envs=8,
-        rollout_steps=500,
+        rollout_steps=int(gym.spec(env_id).max_episode_steps),
         budgets=WALKER_BUDGETS,
         cost_mode="per_episode",
         gamma=0.99,
@@ -87,7 +93,7 @@ def ppo_config(total: int, seed: int):
         pid_kp=0.1,
         pid_ki=0.01,
         pid_kd=0.01,
-        checkpoint_every=10,
+        checkpoint_every=5,
     )
 
 
@@ -234,7 +240,7 @@ def table_run(
     if algo == "td3_lag":
         cfg = td3_config(steps, seed, matmul_precision=precision)
     else:
-        cfg = ppo_config(steps, seed)
+        cfg = ppo_config(steps, seed, env_id)
     run_dir = out / "runs" / f"walkers_{short}_{algo}_seed{seed}"
     t0 = time.perf_counter()
     res = train(cfg, env_id, out_dir=run_dir, resume=True)

@@ -138,6 +138,11 @@ def test_a_nan_cost_from_a_neuromod_env_raises_naming_the_channel_before_lambda_
     assert len(lambdas) == 1  # the first rollout (32 steps) trained; the second raised
 
 
+def _short_walker(steps: int):
+    """Walker2d with a time limit of ``steps``, so a short rollout holds whole episodes."""
+    return lambda: gym.make("neuromod/SafeWalker2dVelocity-v0", max_episode_steps=steps)
+
+
 def test_walkers_train_through_a_same_step_sync_vector_env():
     cfg = _tiny(
         budgets={"velocity": 25.0},
@@ -145,10 +150,24 @@ def test_walkers_train_through_a_same_step_sync_vector_env():
         total_env_steps=2 * 2 * 32,
         rollout_steps=32,
     )
-    res = train(cfg, "neuromod/SafeWalker2dVelocity-v0")
+    res = train(cfg, _short_walker(32))
     assert res.cost_names == ["velocity"] and len(res.metrics) == 2
     for m in res.metrics:
-        assert m["lambda_updated"] == (m["episodes"] > 0)
+        # Every episode ends inside its rollout (by falling or at the time limit).
+        assert m["episodes"] >= 2 and m["lambda_updated"]
+
+
+def test_per_episode_budgets_refuse_rollouts_that_cut_surviving_episodes():
+    # Reseeded every rollout, an episode longer than the rollout never ends inside one:
+    # its cost would never be counted, so the survivors would run unpriced.
+    cfg = _tiny(budgets={"velocity": 25.0}, cost_mode="per_episode", rollout_steps=32)
+    with pytest.raises(ConfigError, match=r"learner\.rollout_steps: 32 .*>= 1000"):
+        train(cfg, "neuromod/SafeWalker2dVelocity-v0")
+    # Per-step budgets do not depend on whole episodes.
+    train(
+        _tiny(budgets={"velocity": 0.05}, rollout_steps=32, total_env_steps=2 * 32),
+        "neuromod/SafeWalker2dVelocity-v0",
+    )
 
 
 def test_average_reward_tracks_the_mean_reward_per_step(linear_env):

@@ -321,12 +321,17 @@ TINY_WALKER = replace(
 )
 
 
+def _short_walker() -> gym.Env:
+    return gym.make("neuromod/SafeWalker2dVelocity-v0", max_episode_steps=30)
+
+
 @pytest.mark.parametrize("case", ["neuromod-pickle", "walker-reseed"])
 def test_an_interrupted_and_resumed_td3_run_equals_an_uninterrupted_one(case, tmp_path):
     if case == "neuromod-pickle":
         cfg, env = TINY, lambda: copy.deepcopy(_linear_cohort(8))
     else:
-        cfg, env = TINY_WALKER, "neuromod/SafeWalker2dVelocity-v0"
+        # A 30-step time limit, so each 30-step epoch holds whole episodes.
+        cfg, env = TINY_WALKER, _short_walker
     straight = train(cfg, env)
     assert straight.updates == 4 and straight.metrics[-1]["gradient_steps"] > 0
     run = tmp_path / "run"

@@ -270,7 +270,7 @@ def test_a_walker_scenario_trains_and_evaluates_the_learner_only(tmp_path):
             "patients": s.patients.model_copy(update={"train": 2, "held_out": 1}),
             "evaluation": s.evaluation.model_copy(update={"episodes": 1}),
             "learner": s.learner.model_copy(
-                update={"env_steps": 256, "n_envs": 2, "config": {"rollout_steps": 128}}
+                update={"env_steps": 3200, "n_envs": 2, "config": {"rollout_steps": 1600}}
             ),
         }
     )

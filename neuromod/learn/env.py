@@ -56,6 +56,36 @@ def make_vector_env(
     raise TypeError(f"cannot make an env from {type(source).__name__}")
 
 
+def episode_limit(env: VectorEnv) -> int | None:
+    """The env's time limit in steps (``spec.max_episode_steps``), None when it has none."""
+    spec = getattr(env, "spec", None)
+    limit = getattr(spec, "max_episode_steps", None)
+    if limit is None and hasattr(env, "envs") and env.envs:
+        limit = getattr(getattr(env.envs[0], "spec", None), "max_episode_steps", None)
+    return int(limit) if limit else None
+
+
+def check_episode_costs(
+    cost_mode: str, env_state: str, env: VectorEnv, field: str, steps: int
+) -> None:
+    """Per-episode budgets under "reseed" need whole episodes inside each rollout (epoch).
+
+    "reseed" restarts every env at each rollout; a per-episode cost is counted when an
+    episode ends. With rollouts shorter than the time limit an episode that survives is cut
+    before it ends and never counted, so the price sees only the episodes that failed early,
+    and a policy that survives runs unpriced. Raises :class:`ConfigError` naming ``field``.
+    """
+    from neuromod.learn.config import ConfigError
+
+    limit = episode_limit(env)
+    if cost_mode == "per_episode" and env_state == "reseed" and limit and steps < limit:
+        raise ConfigError(
+            f"learner.{field}: {steps!r} is not allowed with per-episode budgets on an env "
+            f'reseeded every rollout (env_state "reseed"); (allowed: >= {limit}, the '
+            "episode's time limit, so that every episode that survives is counted)"
+        )
+
+
 def autoreset_mode(env: VectorEnv) -> AutoresetMode:
     """The env's autoreset mode (gymnasium's default, NEXT_STEP, when it does not say)."""
     mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)

@@ -50,6 +50,7 @@ from neuromod.learn.env import (
     EnvSource,
     action_box,
     autoreset_mode,
+    check_episode_costs,
     cost_names,
     make_vector_env,
     observation_dim,
@@ -187,6 +188,7 @@ def _learn(
     env_state = cfg.env_state
     if env_state == "auto":
         env_state = "pickle" if pickles_whole_state(env) else "reseed"
+    check_episode_costs(cfg.cost_mode, env_state, env, "rollout_steps", cfg.rollout_steps)
     all_costs = cost_names(env)
     names, index, budgets = constrained_channels(cfg, all_costs)
     scale = cost_scales(cfg, budgets)
