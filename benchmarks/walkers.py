@@ -238,7 +238,13 @@ def table_run(
 
     short = env_id.split("/")[-1]
     if algo == "td3_lag":
-        cfg = td3_config(steps, seed, matmul_precision=precision)
+        import gymnasium as gym
+
+        import neuromod.envs  # noqa: F401
+
+        # One epoch per time limit (1000 steps; 1600 for BipedalWalker): whole episodes.
+        epoch = int(gym.spec(env_id).max_episode_steps)
+        cfg = td3_config(steps, seed, matmul_precision=precision, epoch_steps=epoch)
     else:
         cfg = ppo_config(steps, seed, env_id)
     run_dir = out / "runs" / f"walkers_{short}_{algo}_seed{seed}"
