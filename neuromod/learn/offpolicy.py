@@ -127,15 +127,7 @@ class StepCollector(Collector):
         terminated, valid)``: ``next_obs`` is the true next observation (a finished episode's
         final one), ``valid`` False on a NEXT_STEP reset step (no transition)."""
         obs = self.obs
-        next_obs, reward, term, trunc, info = self.env.step(u)
-        valid = ~self.pending
-        term = np.asarray(term, dtype=bool) & valid
-        ended = (term | np.asarray(trunc, dtype=bool)) & valid
-        reward = np.asarray(reward, dtype=np.float64).reshape(self.n)
-        cost = self._costs(info, valid, self.t)
-        if not np.all(np.isfinite(reward[valid])):
-            i = int(np.flatnonzero(valid & ~np.isfinite(reward))[0])
-            raise ValueError(f"the env returned a non-finite reward {reward[i]} (env {i})")
+        next_obs, reward, term, ended, valid, cost, info = self._env_step(u, self.t)
         next_obs = np.asarray(next_obs, dtype=np.float32).reshape(self.n, -1)
         self._check_obs(next_obs, self.t)
         true_next = next_obs
@@ -151,21 +143,7 @@ class StepCollector(Collector):
         else:
             self.pending = ended.copy()
         r = np.where(valid, reward, 0.0)
-        self.ep_return += r
-        self.ep_cost += cost
-        self.ep_len += valid
-        if ended.any():
-            for i in np.flatnonzero(ended):
-                self.episodes.append(
-                    {
-                        "return": float(self.ep_return[i]),
-                        "length": int(self.ep_len[i]),
-                        "cost": self.ep_cost[i].copy(),
-                    }
-                )
-                self.ep_return[i] = 0.0
-                self.ep_cost[i] = 0.0
-                self.ep_len[i] = 0
+        self._add_to_episodes(r, cost, valid, ended, self.episodes)
         self.obs = next_obs
         self.t += 1
         return obs, true_next, r, cost, term, valid

@@ -137,15 +137,7 @@ class Collector:
             a, logp, u = actor.sample(
                 torch.from_numpy(obs_n).to(device), noise.to(device, non_blocking=True)
             )
-            next_obs, reward, term, trunc, info = self.env.step(u.cpu().numpy())
-            valid = ~self.pending
-            term = np.asarray(term, dtype=bool) & valid
-            ended = (term | np.asarray(trunc, dtype=bool)) & valid
-            reward = np.asarray(reward, dtype=np.float64).reshape(n)
-            cost = self._costs(info, valid, t)
-            if not np.all(np.isfinite(reward[valid])):
-                i = int(np.flatnonzero(valid & ~np.isfinite(reward))[0])
-                raise ValueError(f"the env returned a non-finite reward {reward[i]} (env {i})")
+            next_obs, reward, term, ended, valid, cost, info = self._env_step(u.cpu().numpy(), t)
 
             r.obs[t] = obs_n
             r.actions[t] = a.cpu().numpy()
@@ -169,20 +161,7 @@ class Collector:
             else:
                 self.pending = ended.copy()
 
-            self.ep_return += np.where(valid, reward, 0.0)
-            self.ep_cost += cost
-            self.ep_len += valid
-            for i in np.flatnonzero(ended):
-                r.episodes.append(
-                    {
-                        "return": float(self.ep_return[i]),
-                        "length": int(self.ep_len[i]),
-                        "cost": self.ep_cost[i].copy(),
-                    }
-                )
-                self.ep_return[i] = 0.0
-                self.ep_cost[i] = 0.0
-                self.ep_len[i] = 0
+            self._add_to_episodes(r.rewards[t], cost, valid, ended, r.episodes)
             self.obs = next_obs
 
         self._check_obs(self.obs, steps)
@@ -193,6 +172,46 @@ class Collector:
         return r
 
     # ---- helpers ---------------------------------------------------------------------------
+    def _env_step(self, u: np.ndarray, t: int) -> tuple[Any, ...]:
+        """Step the env with ``u``; ``(next_obs, reward, terminated, ended, valid, cost, info)``
+        with ``valid`` False on a NEXT_STEP reset step (no transition; nothing ends there) and
+        the reward checked finite on the valid ones."""
+        next_obs, reward, term, trunc, info = self.env.step(u)
+        valid = ~self.pending
+        term = np.asarray(term, dtype=bool) & valid
+        ended = (term | np.asarray(trunc, dtype=bool)) & valid
+        reward = np.asarray(reward, dtype=np.float64).reshape(self.n)
+        cost = self._costs(info, valid, t)
+        if not np.all(np.isfinite(reward[valid])):
+            i = int(np.flatnonzero(valid & ~np.isfinite(reward))[0])
+            raise ValueError(f"the env returned a non-finite reward {reward[i]} (env {i})")
+        return next_obs, reward, term, ended, valid, cost, info
+
+    def _add_to_episodes(
+        self,
+        reward: np.ndarray,
+        cost: np.ndarray,
+        valid: np.ndarray,
+        ended: np.ndarray,
+        episodes: list[dict[str, Any]],
+    ) -> None:
+        """Add one step (``reward`` already 0 where not ``valid``) to the running episode sums;
+        append each ``ended`` episode's return, length and cost to ``episodes``."""
+        self.ep_return += reward
+        self.ep_cost += cost
+        self.ep_len += valid
+        for i in np.flatnonzero(ended):
+            episodes.append(
+                {
+                    "return": float(self.ep_return[i]),
+                    "length": int(self.ep_len[i]),
+                    "cost": self.ep_cost[i].copy(),
+                }
+            )
+            self.ep_return[i] = 0.0
+            self.ep_cost[i] = 0.0
+            self.ep_len[i] = 0
+
     def _costs(self, info: dict[str, Any], valid: np.ndarray, t: int) -> np.ndarray:
         """(n, n_costs) raw costs of this step (from ``final_info`` where a SyncVectorEnv
         put the finishing step's own info); 0 on invalid steps. Raises on a missing or
