@@ -27,7 +27,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import pickle
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -40,19 +39,17 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from neuromod.learn import td3_lag
 from neuromod.learn.checkpoint import (
     CHECKPOINT_NAME,
-    load_checkpoint,
     rng_state,
     save_checkpoint,
     set_rng_state,
 )
-from neuromod.learn.config import ConfigError, TD3LagConfig
+from neuromod.learn.config import TD3LagConfig
 from neuromod.learn.env import (
     EnvSource,
     action_box,
     autoreset_mode,
     check_episode_costs,
     cost_names,
-    make_vector_env,
     observation_dim,
     pickles_whole_state,
 )
@@ -63,10 +60,11 @@ from neuromod.learn.rollout import Collector
 from neuromod.learn.td3_lag import DeterministicActor, LeanAdam, QCritics, TD3Nets
 from neuromod.learn.trainer import (
     TrainResult,
-    _check_same_run,
     _jsonable,
     _pickle_env,
     _write_atomic,
+    opened_env,
+    resume_state,
     rollout_seed,
     select_device,
 )
@@ -83,14 +81,7 @@ def train(
 ) -> TrainResult:
     """Train TD3-Lag (``neuromod.learn.train`` dispatches here); arguments as there, with
     epochs in the place of updates."""
-    out = Path(out_dir) if out_dir is not None else None
-    state = None
-    if resume:
-        if out is None:
-            raise ConfigError("learner.resume: True is not allowed without out_dir")
-        if (out / CHECKPOINT_NAME).exists():
-            state = load_checkpoint(out / CHECKPOINT_NAME)
-            _check_same_run(config, state["config"])
+    out, state = resume_state(config, out_dir, resume)
     threads = torch.get_num_threads()
     precision = torch.backends.mkldnn.matmul.fp32_precision
     torch.set_num_threads(config.torch_threads)
@@ -98,16 +89,8 @@ def train(
         "bf16" if config.matmul_precision == "bf16" else "none"
     )
     try:
-        if state is not None and state["env_pickle"] is not None:
-            venv, owned = pickle.loads(state["env_pickle"]), True
-        else:
-            venv = make_vector_env(env, env_kwargs, config.num_envs)
-            owned = venv is not env  # a vector env handed in stays the caller's, open
-        try:
+        with opened_env(state, env, env_kwargs, config.num_envs) as venv:
             return _learn(config, venv, out, state, progress)
-        finally:
-            if owned:
-                venv.close()
     finally:
         torch.set_num_threads(threads)
         torch.backends.mkldnn.matmul.fp32_precision = precision

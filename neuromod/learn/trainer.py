@@ -28,7 +28,8 @@ import math
 import os
 import pickle
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -141,14 +142,7 @@ def train(
         raise ConfigError(
             "learner: config must be a PPOLagConfig, an A2CLagConfig or a TD3LagConfig"
         )
-    out = Path(out_dir) if out_dir is not None else None
-    state = None
-    if resume:
-        if out is None:
-            raise ConfigError("learner.resume: True is not allowed without out_dir")
-        if (out / CHECKPOINT_NAME).exists():
-            state = load_checkpoint(out / CHECKPOINT_NAME)
-            _check_same_run(config, state["config"])
+    out, state = resume_state(config, out_dir, resume)
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
     try:
@@ -165,13 +159,42 @@ def _train(
     state: dict[str, Any] | None,
     progress: Callable[[dict[str, Any]], None] | None,
 ) -> TrainResult:
+    with opened_env(state, env_source, env_kwargs, cfg.num_envs) as env:
+        return _learn(cfg, env, out, state, progress)
+
+
+def resume_state(
+    config: LearnerConfig | TD3LagConfig, out_dir: str | Path | None, resume: bool
+) -> tuple[Path | None, dict[str, Any] | None]:
+    """``(out, checkpoint state or None)``; with ``resume``, the checkpoint in ``out_dir``
+    if there is one, refused (``ConfigError``) if it was made by another configuration."""
+    out = Path(out_dir) if out_dir is not None else None
+    state = None
+    if resume:
+        if out is None:
+            raise ConfigError("learner.resume: True is not allowed without out_dir")
+        if (out / CHECKPOINT_NAME).exists():
+            state = load_checkpoint(out / CHECKPOINT_NAME)
+            _check_same_run(config, state["config"])
+    return out, state
+
+
+@contextmanager
+def opened_env(
+    state: dict[str, Any] | None,
+    env_source: EnvSource,
+    env_kwargs: dict[str, Any] | None,
+    num_envs: int,
+) -> Iterator[VectorEnv]:
+    """The run's vector env: the checkpoint's pickled one, or one made from ``env_source``;
+    closed afterwards unless it is a vector env the caller handed in (that stays open)."""
     if state is not None and state["env_pickle"] is not None:
         env, owned = pickle.loads(state["env_pickle"]), True
     else:
-        env = make_vector_env(env_source, env_kwargs, cfg.num_envs)
-        owned = env is not env_source  # a vector env handed in stays the caller's, open
+        env = make_vector_env(env_source, env_kwargs, num_envs)
+        owned = env is not env_source
     try:
-        return _learn(cfg, env, out, state, progress)
+        yield env
     finally:
         if owned:
             env.close()
