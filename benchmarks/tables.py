@@ -39,6 +39,14 @@ RESULTS = ROOT / "benchmarks" / "results"
 BASELINES = ("off", "cdbs", "single_threshold", "dual_threshold", "pi")
 
 
+def scenario(name: str, seed: int):
+    """The shipped scenario ``name`` with its seed set to ``seed`` (as ``neuromod run --seed``)."""
+    from neuromod.scenario import load_scenario
+
+    s = load_scenario(ROOT / "scenarios" / f"{name}.toml")
+    return s if seed == s.seed else s.model_copy(update={"seed": seed})
+
+
 def _mean(m: dict[str, Any], key: str) -> float | None:
     v = m.get(key)
     return None if not isinstance(v, dict) else v.get("mean")
@@ -117,11 +125,8 @@ def frontier(name: str, seed: int) -> list[dict]:
     """
     from neuromod.controllers import make_controller
     from neuromod.runner import NeuromodEvaluator, NullRecorder, QuietProgress
-    from neuromod.scenario import load_scenario
 
-    s = load_scenario(ROOT / "scenarios" / f"{name}.toml")
-    if seed != s.seed:
-        s = s.model_copy(update={"seed": seed})
+    s = scenario(name, seed)
     ev = NeuromodEvaluator(s, NullRecorder(), QuietProgress())
     kw = {"limits": ev.limits, "dt_s": ev.dt_s}
     top = float(s.baselines.cdbs.amplitude_ma)
@@ -166,11 +171,8 @@ def write_frontier(name: str, seed: int) -> list[dict]:
 
 def run_one(name: str, seed: int) -> dict[str, Any]:
     from neuromod.runner import run
-    from neuromod.scenario import load_scenario
 
-    s = load_scenario(ROOT / "scenarios" / f"{name}.toml")
-    if seed != s.seed:
-        s = s.model_copy(update={"seed": seed})
+    s = scenario(name, seed)
     out = RESULTS / "runs" / f"{name}-seed{seed}"
     if out.exists():
         shutil.rmtree(out)

@@ -63,6 +63,15 @@ def td3_config(total: int, seed: int, **over: Any):
     return TD3LagConfig(**kw)
 
 
+def time_limit(env_id: str) -> int:
+    """The env's ``max_episode_steps`` (1000 for Walker2d and Ant, 1600 for BipedalWalker)."""
+    import gymnasium as gym
+
+    import neuromod.envs  # noqa: F401
+
+    return int(gym.spec(env_id).max_episode_steps)
+
+
 def ppo_config(total: int, seed: int, env_id: str = WALKER2D):
     """PPO-Lag for the walkers: 8 envs x one time limit per rollout (1000 steps; 1600 for
     BipedalWalker), so rollouts hold whole episodes (each env is
@@ -75,16 +84,13 @@ def ppo_config(total: int, seed: int, env_id: str = WALKER2D):
     neuromodulation gains kp 0.05, ki 0.02) priced the cost about 600 times too weakly for
     these tasks (one unit of scaled cost is 25 of the velocity cost): the episode cost rose to
     over 200 while lambda crept to 22 in scaled units (below 1 in raw ones)."""
-    import gymnasium as gym
-
-    import neuromod.envs  # noqa: F401
     from neuromod.learn import WALKER_BUDGETS, PPOLagConfig
 
     return PPOLagConfig(
         total_env_steps=total,
         seed=seed,
         num_envs=8,
-        rollout_steps=int(gym.spec(env_id).max_episode_steps),
+        rollout_steps=time_limit(env_id),
         budgets=WALKER_BUDGETS,
         cost_mode="per_episode",
         gamma=0.99,
@@ -183,13 +189,7 @@ def evaluate(
         actor = controller.actor
 
         def act(obs: np.ndarray) -> np.ndarray:
-            o = np.asarray(obs, dtype=np.float64).reshape(1, -1)
-            if controller.obs_mean is not None:
-                o = np.clip(
-                    (o - controller.obs_mean) / controller._std,
-                    -controller.obs_clip,
-                    controller.obs_clip,
-                )
+            o = controller.normalize(np.asarray(obs, dtype=np.float64).reshape(1, -1))
             x = torch.from_numpy(o.astype(np.float32))
             noise = torch.randn((1, controller.n_channels), generator=gen)
             return actor.sample(x, noise)[2].numpy()[0]
@@ -238,13 +238,8 @@ def table_run(
 
     short = env_id.split("/")[-1]
     if algo == "td3_lag":
-        import gymnasium as gym
-
-        import neuromod.envs  # noqa: F401
-
-        # One epoch per time limit (1000 steps; 1600 for BipedalWalker): whole episodes.
-        epoch = int(gym.spec(env_id).max_episode_steps)
-        cfg = td3_config(steps, seed, matmul_precision=precision, epoch_steps=epoch)
+        # One epoch per time limit: whole episodes.
+        cfg = td3_config(steps, seed, matmul_precision=precision, epoch_steps=time_limit(env_id))
     else:
         cfg = ppo_config(steps, seed, env_id)
     run_dir = out / "runs" / f"walkers_{short}_{algo}_seed{seed}"

@@ -76,14 +76,19 @@ class LearnedController:
     def reset(self, n_envs: int) -> None:
         """Nothing to reset: the policy is a function of the current observation."""
 
+    def normalize(self, obs: np.ndarray) -> np.ndarray:
+        """``(n, obs_dim)`` observations as the actor sees them: standardised by the training
+        statistics and clipped to +-``obs_clip`` (unchanged without a normaliser)."""
+        if self.obs_mean is None:
+            return obs
+        return np.clip((obs - self.obs_mean) / self._std, -self.obs_clip, self.obs_clip)
+
     def act(self, observation: np.ndarray) -> np.ndarray:
         """Observation ``(n, obs_dim)`` -> amplitude ``(n, n_channels)``, mA (float64); a
         single ``(obs_dim,)`` observation gives ``(n_channels,)``."""
         obs = np.asarray(observation, dtype=np.float64)
         single = obs.ndim == 1
-        obs = obs.reshape(1, -1) if single else obs
-        if self.obs_mean is not None:
-            obs = np.clip((obs - self.obs_mean) / self._std, -self.obs_clip, self.obs_clip)
+        obs = self.normalize(obs.reshape(1, -1) if single else obs)
         x = torch.from_numpy(obs.astype(np.float32)).to(self._device)
         a = _forward(self._layers, x)
         f = (torch.tanh(a) if self._squash == "tanh" else a.clamp(-1.0, 1.0)).cpu().numpy()
