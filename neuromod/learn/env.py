@@ -65,18 +65,22 @@ def episode_limit(env: VectorEnv) -> int | None:
     return int(limit) if limit else None
 
 
-def check_episode_costs(
-    cost_mode: str, env_state: str, env: VectorEnv, field: str, steps: int
-) -> None:
-    """Per-episode budgets under "reseed" need whole episodes inside each rollout (epoch).
+def resolve_env_state(
+    env_state: str, cost_mode: str, env: VectorEnv, field: str, steps: int
+) -> str:
+    """The run's env-state mode ("auto": "pickle" where the env pickles whole, else
+    "reseed"), refusing per-episode budgets that a "reseed" run could not price.
 
-    "reseed" restarts every env at each rollout; a per-episode cost is counted when an
-    episode ends. With rollouts shorter than the time limit an episode that survives is cut
-    before it ends and never counted, so the price sees only the episodes that failed early,
-    and a policy that survives runs unpriced. Raises :class:`ConfigError` naming ``field``.
+    "reseed" restarts every env at each rollout (epoch); a per-episode cost is counted when
+    an episode ends. With rollouts shorter than the time limit an episode that survives is
+    cut before it ends and never counted, so the price sees only the episodes that failed
+    early, and a policy that survives runs unpriced. Raises :class:`ConfigError` naming
+    ``field`` (the rollout or epoch length, ``steps``).
     """
     from neuromod.learn.config import ConfigError
 
+    if env_state == "auto":
+        env_state = "pickle" if pickles_whole_state(env) else "reseed"
     limit = episode_limit(env)
     if cost_mode == "per_episode" and env_state == "reseed" and limit and steps < limit:
         raise ConfigError(
@@ -84,6 +88,7 @@ def check_episode_costs(
             f'reseeded every rollout (env_state "reseed"); (allowed: >= {limit}, the '
             "episode's time limit, so that every episode that survives is counted)"
         )
+    return env_state
 
 
 def autoreset_mode(env: VectorEnv) -> AutoresetMode:

@@ -48,10 +48,9 @@ from neuromod.learn.env import (
     EnvSource,
     action_box,
     autoreset_mode,
-    check_episode_costs,
     cost_names,
     observation_dim,
-    pickles_whole_state,
+    resolve_env_state,
 )
 from neuromod.learn.lagrangian import constrained_channels, cost_scales, make_accountant
 from neuromod.learn.normalize import RunningMeanStd
@@ -140,10 +139,7 @@ def _learn(
     progress: Callable[[dict[str, Any]], None] | None,
 ) -> TrainResult:
     device = select_device(cfg.device)
-    env_state = cfg.env_state
-    if env_state == "auto":
-        env_state = "pickle" if pickles_whole_state(env) else "reseed"
-    check_episode_costs(cfg.cost_mode, env_state, env, "epoch_steps", cfg.epoch_steps)
+    env_state = resolve_env_state(cfg.env_state, cfg.cost_mode, env, "epoch_steps", cfg.epoch_steps)
     all_costs = cost_names(env)
     names, index, budgets = constrained_channels(cfg, all_costs)  # type: ignore[arg-type]
     scale = cost_scales(cfg, budgets)  # type: ignore[arg-type]

@@ -51,11 +51,10 @@ from neuromod.learn.env import (
     EnvSource,
     action_box,
     autoreset_mode,
-    check_episode_costs,
     cost_names,
     make_vector_env,
     observation_dim,
-    pickles_whole_state,
+    resolve_env_state,
 )
 from neuromod.learn.gae import gae
 from neuromod.learn.lagrangian import (
@@ -208,10 +207,9 @@ def _learn(
     progress: Callable[[dict[str, Any]], None] | None,
 ) -> TrainResult:
     device = select_device(cfg.device)
-    env_state = cfg.env_state
-    if env_state == "auto":
-        env_state = "pickle" if pickles_whole_state(env) else "reseed"
-    check_episode_costs(cfg.cost_mode, env_state, env, "rollout_steps", cfg.rollout_steps)
+    env_state = resolve_env_state(
+        cfg.env_state, cfg.cost_mode, env, "rollout_steps", cfg.rollout_steps
+    )
     all_costs = cost_names(env)
     names, index, budgets = constrained_channels(cfg, all_costs)
     scale = cost_scales(cfg, budgets)
