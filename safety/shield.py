@@ -359,13 +359,12 @@ class Shield:
             if self._cap_binds and s > total:
                 theta = min(max((total - self._sum_amin) / (s - self._sum_amin), 0.0), 1.0)
                 lo = [amin[c] + (lo[c] - amin[c]) * theta for c in rc]
-        if not all(math.isfinite(x) for x in p):
-            if prev_ok:
-                fb = Fallback.PROPOSAL_NOT_FINITE
-            u = [math.nan] * len(p)
-        elif prev_ok:
+        if prev_ok and all(math.isfinite(x) for x in p):
             u = self._closed_form_one(p, lo, hi)
         else:
+            # No projection to trust: NaN fails verification and takes the fallback below.
+            if prev_ok:
+                fb = Fallback.PROPOSAL_NOT_FINITE
             u = [math.nan] * len(p)
         # Verify every bound on what came out, then clamp the rounding-level rest.
         bad = fb != Fallback.NONE

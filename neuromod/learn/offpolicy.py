@@ -40,12 +40,7 @@ from neuromod.learn.config import TD3LagConfig
 from neuromod.learn.env import (
     EnvSource,
     action_box,
-    autoreset_mode,
-    cost_names,
-    observation_dim,
-    resolve_env_state,
 )
-from neuromod.learn.lagrangian import constrained_channels, cost_scales, make_accountant
 from neuromod.learn.normalize import RunningMeanStd
 from neuromod.learn.replay import ReplayBuffer
 from neuromod.learn.rollout import Collector
@@ -54,7 +49,6 @@ from neuromod.learn.trainer import (
     RunFolder,
     TrainResult,
     opened_env,
-    restore_shared,
     resume_state,
     rollout_seed,
     select_device,
@@ -131,20 +125,20 @@ def _learn(
     progress: Callable[[dict[str, Any]], None] | None,
 ) -> TrainResult:
     device = select_device(cfg.device)
-    env_state = resolve_env_state(cfg.env_state, cfg.cost_mode, env, "epoch_steps", cfg.epoch_steps)
-    all_costs = cost_names(env)
-    names, index, budgets = constrained_channels(cfg, all_costs)  # type: ignore[arg-type]
-    scale = cost_scales(cfg, budgets)  # type: ignore[arg-type]
+    folder = RunFolder(out, cfg, env, StepCollector, "epoch_steps")
     n_envs = env.num_envs
     n_epochs = math.ceil(cfg.total_env_steps / (n_envs * cfg.epoch_steps))
 
     # Everything that learns, seeded.
     torch.manual_seed(cfg.seed)
-    obs_dim = observation_dim(env)
     low, high = action_box(env)
     act_dim = low.size
-    actor = DeterministicActor(obs_dim, low, high, cfg.hidden_sizes, cfg.activation).to(device)
-    critics = QCritics(obs_dim, act_dim, 2 + len(names), cfg.hidden_sizes, cfg.activation)
+    actor = DeterministicActor(folder.obs_dim, low, high, cfg.hidden_sizes, cfg.activation).to(
+        device
+    )
+    critics = QCritics(
+        folder.obs_dim, act_dim, 2 + len(folder.names), cfg.hidden_sizes, cfg.activation
+    )
     critics = critics.to(device)
     nets = TD3Nets(
         actor=actor,
@@ -154,13 +148,8 @@ def _learn(
         actor_opt=_adam(actor.parameters(), cfg.actor_lr, device),
         critic_opt=_adam(critics.parameters(), cfg.critic_lr, device),
     )
-    accountant = make_accountant(cfg, budgets)  # type: ignore[arg-type]
-    obs_rms = RunningMeanStd((obs_dim,)) if cfg.normalize_obs else None
-    buffer = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim, len(names))
-    generator = torch.Generator().manual_seed(cfg.seed)
-    collector = StepCollector(env, autoreset_mode(env), all_costs)
-    metrics: list[dict[str, Any]] = []
-    start, env_steps, grad_steps, credit = 0, 0, 0, 0.0
+    buffer = ReplayBuffer(cfg.buffer_size, folder.obs_dim, act_dim, len(folder.names))
+    grad_steps, credit = 0, 0.0
 
     if state is not None:
         for key, module in (
@@ -173,38 +162,23 @@ def _learn(
         ):
             module.load_state_dict(state[key])
         buffer.load_state_dict(state["replay"])
-        start, env_steps, metrics = restore_shared(state, accountant, obs_rms, generator, collector)
         grad_steps, credit = int(state["gradient_steps"]), float(state["update_credit"])
-    elif env_state == "pickle":
-        collector.reset(seed=cfg.seed)
+    start, env_steps = folder.begin(state)
+    accountant, obs_rms, generator = folder.accountant, folder.obs_rms, folder.generator
+    collector: StepCollector = folder.collector  # type: ignore[assignment]
 
-    folder = RunFolder(
-        out,
-        cfg,
-        env=env,
-        env_state=env_state,
-        collector=collector,
-        accountant=accountant,
-        names=names,
-        budgets=budgets,
-        scale=scale,
-        obs_rms=obs_rms,
-        generator=generator,
-        metrics=metrics,
-    )
-
-    index_t = index.tolist()
-    inv_scale = (1.0 / scale).astype(np.float32)
+    index_t = folder.index.tolist()
+    inv_scale = (1.0 / folder.scale).astype(np.float32)
     sigma = float(cfg.exploration_noise)
     norm = _Normaliser(obs_rms, cfg.obs_clip, device)
     mkldnn = torch.backends.mkldnn.matmul
     precision = mkldnn.fp32_precision  # as train() set it for the run
     for epoch in range(start, n_epochs):
         t0 = time.perf_counter()
-        if env_state == "reseed":
+        if folder.env_state == "reseed":
             collector.reset(seed=rollout_seed(cfg.seed, epoch))
         collector.episodes = []
-        sums = _EpochSums(len(all_costs), 2 + len(names), device)
+        sums = _EpochSums(len(folder.all_costs), 2 + len(folder.names), device)
         lambdas = torch.as_tensor(accountant.lambdas, dtype=torch.float32, device=device)
 
         for _ in range(cfg.epoch_steps):
@@ -259,22 +233,22 @@ def _learn(
 
         # Price: one multiplier step per epoch (CostError names a NaN channel).
         lambdas_before = accountant.lambdas
-        j_raw = _constraint_costs(cfg, sums, collector.episodes, index)
+        j_raw = _constraint_costs(cfg, sums, collector.episodes, folder.index)
         if j_raw is not None:
-            accountant.update(j_raw / scale)
+            accountant.update(j_raw / folder.scale)
 
         # Record, checkpoint, report.
         dt = time.perf_counter() - t0
-        m = sums.metrics(epoch, env_steps, dt, collector.episodes, all_costs)
+        m = sums.metrics(epoch, env_steps, dt, collector.episodes, folder.all_costs)
         m.update(
             {
                 "constraint_cost": (
-                    None if j_raw is None else dict(zip(names, j_raw.tolist(), strict=True))
+                    None if j_raw is None else dict(zip(folder.names, j_raw.tolist(), strict=True))
                 ),
-                "budget": dict(budgets),
+                "budget": dict(folder.budgets),
                 "lambda": accountant.multipliers,
                 "lambda_updated": bool(j_raw is not None),
-                "lambda_before": dict(zip(names, lambdas_before.tolist(), strict=True)),
+                "lambda_before": dict(zip(folder.names, lambdas_before.tolist(), strict=True)),
                 "gradient_steps_total": grad_steps,
                 "lr": {"actor": cfg.actor_lr, "critic": cfg.critic_lr},
             }
@@ -296,7 +270,7 @@ def _learn(
                 replay=buffer.state_dict(),
             )
         if progress is not None:
-            progress(metrics[-1])
+            progress(folder.metrics[-1])
 
     return folder.result(nets.actor, nets.critics, env_steps, max(start, n_epochs))
 

@@ -207,34 +207,30 @@ def _learn(
     progress: Callable[[dict[str, Any]], None] | None,
 ) -> TrainResult:
     device = select_device(cfg.device)
-    env_state = resolve_env_state(
-        cfg.env_state, cfg.cost_mode, env, "rollout_steps", cfg.rollout_steps
-    )
-    all_costs = cost_names(env)
-    names, index, budgets = constrained_channels(cfg, all_costs)
-    scale = cost_scales(cfg, budgets)
+    folder = RunFolder(out, cfg, env, Collector, "rollout_steps")
     n_envs = env.num_envs
     n_updates = math.ceil(cfg.total_env_steps / (n_envs * cfg.rollout_steps))
     gamma = 1.0 if cfg.average_reward else cfg.gamma
 
     # Everything that learns, seeded.
     torch.manual_seed(cfg.seed)
-    obs_dim = observation_dim(env)
     low, high = action_box(env)
     actor = Actor(
-        obs_dim, low, high, cfg.hidden_sizes, cfg.activation, cfg.init_log_std, cfg.action_squash
+        folder.obs_dim,
+        low,
+        high,
+        cfg.hidden_sizes,
+        cfg.activation,
+        cfg.init_log_std,
+        cfg.action_squash,
     ).to(device)
-    critics = Critics(obs_dim, 1 + len(names), cfg.hidden_sizes, cfg.activation).to(device)
+    critics = Critics(folder.obs_dim, 1 + len(folder.names), cfg.hidden_sizes, cfg.activation).to(
+        device
+    )
     actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, eps=1e-5)
     critic_opt = torch.optim.Adam(critics.parameters(), lr=cfg.critic_lr, eps=1e-5)
-    accountant = make_accountant(cfg, budgets)
-    obs_rms = RunningMeanStd((obs_dim,)) if cfg.normalize_obs else None
-    returns = ReturnStats(n_envs, 1 + len(names), cfg.gamma, center=not cfg.average_reward)
-    rho = np.zeros(1 + len(names))  # average reward (and cost) per step, if used
-    generator = torch.Generator().manual_seed(cfg.seed)
-    collector = Collector(env, autoreset_mode(env), all_costs)
-    metrics: list[dict[str, Any]] = []
-    start, env_steps = 0, 0
+    returns = ReturnStats(n_envs, 1 + len(folder.names), cfg.gamma, center=not cfg.average_reward)
+    rho = np.zeros(1 + len(folder.names))  # average reward (and cost) per step, if used
 
     if state is not None:
         actor.load_state_dict(state["actor"])
@@ -243,23 +239,12 @@ def _learn(
         critic_opt.load_state_dict(state["critic_opt"])
         returns.load_state_dict(state["returns"])
         rho = state["rho"].numpy().copy()
-        start, env_steps, metrics = restore_shared(state, accountant, obs_rms, generator, collector)
-    elif env_state == "pickle":
-        collector.reset(seed=cfg.seed)
-
-    folder = RunFolder(
-        out,
-        cfg,
-        env=env,
-        env_state=env_state,
-        collector=collector,
-        accountant=accountant,
-        names=names,
-        budgets=budgets,
-        scale=scale,
-        obs_rms=obs_rms,
-        generator=generator,
-        metrics=metrics,
+    start, env_steps = folder.begin(state)
+    accountant, obs_rms, generator, collector = (
+        folder.accountant,
+        folder.obs_rms,
+        folder.generator,
+        folder.collector,
     )
 
     run_update = UPDATES[cfg.algo]
@@ -269,7 +254,7 @@ def _learn(
             frac = 1.0 - update / n_updates
             actor_opt.param_groups[0]["lr"] = frac * cfg.actor_lr
             critic_opt.param_groups[0]["lr"] = frac * cfg.critic_lr
-        if env_state == "reseed":
+        if folder.env_state == "reseed":
             collector.reset(seed=rollout_seed(cfg.seed, update))
             returns.new_episodes()
 
@@ -281,13 +266,13 @@ def _learn(
 
         # 2. Price: one multiplier step per rollout (CostError names a NaN channel).
         lambdas_before = accountant.lambdas
-        j_raw = constraint_costs(rollout, index, cfg)
+        j_raw = constraint_costs(rollout, folder.index, cfg)
         if j_raw is not None:
-            accountant.update(j_raw / scale)
+            accountant.update(j_raw / folder.scale)
 
         # 3. Evaluate: GAE for the reward and every constrained cost.
         channels = np.concatenate(
-            [rollout.rewards[..., None], rollout.costs[..., index] / scale], axis=-1
+            [rollout.rewards[..., None], rollout.costs[..., folder.index] / folder.scale], axis=-1
         )
         if cfg.average_reward:
             mean = channels[rollout.valid].mean(axis=0)
@@ -304,10 +289,19 @@ def _learn(
         # 5. Record, checkpoint, report.
         dt = time.perf_counter() - t0
         m = _metrics(
-            update, env_steps, dt, rollout, all_costs, names, budgets, j_raw, scale, accountant
+            update,
+            env_steps,
+            dt,
+            rollout,
+            folder.all_costs,
+            folder.names,
+            folder.budgets,
+            j_raw,
+            folder.scale,
+            accountant,
         )
         m["lambda_updated"] = bool(j_raw is not None)
-        m["lambda_before"] = dict(zip(names, lambdas_before.tolist(), strict=True))
+        m["lambda_before"] = dict(zip(folder.names, lambdas_before.tolist(), strict=True))
         if cfg.average_reward:
             m["rho"] = rho.tolist()
         m["lr"] = {
@@ -330,7 +324,7 @@ def _learn(
                 rho=torch.from_numpy(np.asarray(rho, dtype=np.float64).copy()),
             )
         if progress is not None:
-            progress(metrics[-1])
+            progress(folder.metrics[-1])
 
     return folder.result(actor, critics, env_steps, max(start, n_updates))
 
@@ -461,44 +455,68 @@ def _check_same_run(cfg: LearnerConfig, saved: dict[str, Any]) -> None:
 
 
 class RunFolder:
-    """What a run writes to ``out_dir``, and the result it returns; both learners' loops go
+    """What every learner sets up, saves and returns the same way; both learners' loops go
     through it, so their folders and checkpoints read the same.
 
-    ``config.json``; one ``metrics.jsonl`` line per update; the checkpoint every
-    ``checkpoint_every`` updates and after the last: what every learner saves (accountant,
-    normaliser, random states, collector, env) plus the learner's own parts.
+    Built before the learner seeds and builds its networks (it draws no random numbers): the
+    env-state mode, the constrained channels, their budgets and cost scales, the accountant,
+    the observation normaliser, the learner's generator and the collector
+    (``collector_type``). :meth:`begin`, after the networks, restores a checkpoint's shared
+    state (or starts the env) and opens ``out_dir``: ``config.json``; one ``metrics.jsonl``
+    line per update; the checkpoint every ``checkpoint_every`` updates and after the last:
+    the shared state plus the learner's own parts.
     """
 
     def __init__(
         self,
         out: Path | None,
         cfg: LearnerConfig | TD3LagConfig,
-        *,
         env: VectorEnv,
-        env_state: str,
-        collector: Collector,
-        accountant: Accountant,
-        names: list[str],
-        budgets: dict[str, float],
-        scale: np.ndarray,
-        obs_rms: RunningMeanStd | None,
-        generator: torch.Generator,
-        metrics: list[dict[str, Any]],
+        collector_type: type[Collector],
+        steps_field: str,
     ) -> None:
-        self.out, self.cfg, self.env, self.env_state = out, cfg, env, env_state
-        self.collector, self.accountant, self.names, self.budgets = (
-            collector,
-            accountant,
-            names,
-            budgets,
+        self.out, self.cfg, self.env = out, cfg, env
+        # (TD3LagConfig carries every field these read; they are typed on LearnerConfig.)
+        self.env_state = resolve_env_state(
+            cfg.env_state, cfg.cost_mode, env, steps_field, getattr(cfg, steps_field)
         )
-        self.scale, self.obs_rms, self.generator, self.metrics = scale, obs_rms, generator, metrics
+        self.all_costs = cost_names(env)
+        self.names, self.index, self.budgets = constrained_channels(cfg, self.all_costs)  # type: ignore[arg-type]
+        self.scale = cost_scales(cfg, self.budgets)  # type: ignore[arg-type]
+        self.obs_dim = observation_dim(env)
+        self.accountant = make_accountant(cfg, self.budgets)  # type: ignore[arg-type]
+        self.obs_rms = RunningMeanStd((self.obs_dim,)) if cfg.normalize_obs else None
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.collector = collector_type(env, autoreset_mode(env), self.all_costs)
+        self.metrics: list[dict[str, Any]] = []
         self.checkpoint = None if out is None else out / CHECKPOINT_NAME
+
+    def begin(self, state: dict[str, Any] | None) -> tuple[int, int]:
+        """Restore what :meth:`save` saved for every learner from ``state`` (None: a fresh
+        run, whose env is reset with the run's seed in "pickle" mode), write ``config.json``
+        and ``metrics.jsonl``; ``(update, env_steps)`` to go on from. Call it after the
+        learner has built its networks (it sets the global random states)."""
+        start, env_steps = 0, 0
+        if state is not None:
+            self.accountant.load_state_dict(state["accountant"])
+            if self.obs_rms is not None:
+                self.obs_rms.load_state_dict(state["obs_rms"])
+            self.generator.set_state(state["generator"])
+            set_rng_state(state["rng"])
+            self.collector.load_state_dict(state["collector"])
+            start, env_steps = int(state["update"]), int(state["env_steps"])
+            self.metrics = list(state["metrics"])
+        elif self.env_state == "pickle":
+            self.collector.reset(seed=self.cfg.seed)
+        out = self.out
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
-            _write_atomic(out / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
+            _write_atomic(out / "config.json", json.dumps(self.cfg.to_dict(), indent=2) + "\n")
             # A resumed run drops whatever an interrupted one logged after its checkpoint.
-            _write_atomic(out / "metrics.jsonl", "".join(json.dumps(m) + "\n" for m in metrics))
+            _write_atomic(
+                out / "metrics.jsonl", "".join(json.dumps(m) + "\n" for m in self.metrics)
+            )
+        return start, env_steps
 
     def record(self, m: dict[str, Any]) -> None:
         """Append one update's metrics (to the list and to ``metrics.jsonl``)."""
@@ -556,23 +574,6 @@ class RunFolder:
             updates=updates,
             checkpoint_path=ckpt if ckpt is not None and ckpt.exists() else None,
         )
-
-
-def restore_shared(
-    state: dict[str, Any],
-    accountant: Accountant,
-    obs_rms: RunningMeanStd | None,
-    generator: torch.Generator,
-    collector: Collector,
-) -> tuple[int, int, list[dict[str, Any]]]:
-    """Load what :func:`run_state` saved for every learner; ``(update, env_steps, metrics)``."""
-    accountant.load_state_dict(state["accountant"])
-    if obs_rms is not None:
-        obs_rms.load_state_dict(state["obs_rms"])
-    generator.set_state(state["generator"])
-    set_rng_state(state["rng"])
-    collector.load_state_dict(state["collector"])
-    return int(state["update"]), int(state["env_steps"]), list(state["metrics"])
 
 
 def rollout_seed(seed: int, update: int) -> int:
