@@ -28,6 +28,7 @@ import os
 import sys
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -176,12 +177,10 @@ def main() -> None:
     args = ap.parse_args()
     res = run(args.steps, args.warmup, args.seed, args.calibration_s)
     if args.save:
-        path = os.path.join(os.path.dirname(__file__), "results", "loop.json")
-        saved = json.load(open(path)) if os.path.exists(path) else {"runs": []}
+        path = Path(__file__).parent / "results" / "loop.json"
+        saved = json.loads(path.read_text()) if path.exists() else {"runs": []}
         saved["runs"].append(res)
-        with open(path, "w") as f:
-            json.dump(saved, f, indent=1)
-            f.write("\n")
+        path.write_text(json.dumps(saved, indent=1) + "\n")
     b = res["breakdown_p50_us"]
     print(
         f"device step p50 {res['step_p50_us']} us, p99 {res['step_p99_us']} us "
