@@ -13,12 +13,26 @@ does the same), and the accountant moves lambda, once per policy update, by one 
   on the same gradient, as OmniSafe does), clamped at ``lambda_max``;
 * the PID Lagrangian (Stooke, Achiam & Abbeel 2020, ICML, Algorithm 2):
 
-      Delta_t = J_c,t - d
+      Delta_t = clip(J_c,t - d, -e, e)                           (e: ``error_clip``)
       P_t = a_p P_{t-1} + (1 - a_p) Delta_t                     (EMA of the error)
-      I_t = max(0, I_{t-1} + K_i Delta_t)                       (integral, kept >= 0)
+      I_t = min(lambda_max, max(0, I_{t-1} + K_i Delta_t))      (integral, anti-windup)
       C_t = a_d C_{t-1} + (1 - a_d) J_c,t                       (EMA of the cost)
       D_t = max(0, C_t - C_{t-delay})                           (only rising cost counts)
       lambda_t = min(lambda_max, max(0, K_p P_t + I_t + K_d D_t))
+
+Two guards keep the price from winding up (``docs/learner.md`` measures both):
+
+* **anti-windup**: the PID integral is clamped to [0, lambda_max], so once lambda sits at its
+  cap the integral stops growing, and it never holds more than the cap can use;
+* **a symmetric error** (``error_clip``): with costs divided by their budgets (d = 1) the raw
+  error J_c / d - 1 lies in [-1, inf): one bad episode at 40 times the budget pushes lambda
+  up as much as 40 episodes at zero cost pull it down. Clipping it to [-e, e] (e = 1 for
+  budget-normalised costs) makes rising and falling equally fast. Both dual ascent and the
+  PID terms see the clipped error (the derivative term reads the cost itself, unclipped,
+  but only rises).
+
+``warmup``: the first ``warmup`` updates only record the cost; lambda stays at its start and
+no state moves (OmniSafe's TD3Lag waits likewise before its multiplier learns).
 
 A NaN or infinite cost never reaches lambda: by default it raises :class:`CostError` naming
 the channel; with ``on_invalid="refuse"`` it is written in the ledger and lambda stays.
@@ -81,6 +95,8 @@ class Accountant:
         lambda_max: float = 100.0,
         pid: PIDGains | None = None,
         on_invalid: Literal["raise", "refuse"] = "raise",
+        error_clip: float | None = None,
+        warmup: int = 0,
     ) -> None:
         if not budgets:
             raise ValueError("an accountant needs at least one budget")
@@ -103,7 +119,20 @@ class Accountant:
             raise ValueError(f"accountant.lr: {lr!r} is not allowed (allowed: a finite number > 0)")
         if not (lambda_max > 0):
             raise ValueError(f"accountant.lambda_max: {lambda_max!r} is not allowed (allowed: > 0)")
+        if error_clip is not None and not (
+            isinstance(error_clip, int | float) and math.isfinite(error_clip) and error_clip > 0
+        ):
+            raise ValueError(
+                f"accountant.error_clip: {error_clip!r} is not allowed "
+                "(allowed: None or a finite number > 0)"
+            )
+        if not (isinstance(warmup, int) and not isinstance(warmup, bool) and warmup >= 0):
+            raise ValueError(
+                f"accountant.warmup: {warmup!r} is not allowed (allowed: an integer >= 0)"
+            )
         self.names: tuple[str, ...] = tuple(budgets)
+        self.error_clip = None if error_clip is None else float(error_clip)
+        self.warmup = int(warmup)
         self.budgets = np.array([float(budgets[n]) for n in self.names])
         self.method = method
         self.lr = float(lr)
@@ -173,7 +202,11 @@ class Accountant:
             )
         before = self._lam.copy()
         err = np.where(valid, costs - self.budgets, 0.0)
-        if self.method == "dual_ascent":
+        if self.error_clip is not None:
+            err = np.clip(err, -self.error_clip, self.error_clip)
+        if self.n_updates < self.warmup:
+            new = before  # warming up: the cost is recorded, the price waits
+        elif self.method == "dual_ascent":
             new = self._dual_step(err, valid)
         else:
             new = self._pid_step(err, np.where(valid, costs, 0.0), valid)
@@ -203,14 +236,16 @@ class Accountant:
         m = np.where(valid, b1 * self._adam_m + (1 - b1) * g, self._adam_m)
         v = np.where(valid, b2 * self._adam_v + (1 - b2) * g * g, self._adam_v)
         self._adam_m, self._adam_v = m, v
-        t = self.n_updates + 1
+        t = self.n_updates + 1 - self.warmup
         step = self.lr * (m / (1 - b1**t)) / (np.sqrt(v / (1 - b2**t)) + eps)
         return self._lam - step
 
     def _pid_step(self, err: np.ndarray, costs: np.ndarray, valid: np.ndarray) -> np.ndarray:
         g = self.pid
         self._pid_p = np.where(valid, g.p_ema * self._pid_p + (1 - g.p_ema) * err, self._pid_p)
-        self._pid_i = np.where(valid, np.maximum(0.0, self._pid_i + g.ki * err), self._pid_i)
+        # Anti-windup: the integral never holds more than the multiplier can use.
+        integral = np.clip(self._pid_i + g.ki * err, 0.0, self.lambda_max)
+        self._pid_i = np.where(valid, integral, self._pid_i)
         self._pid_c = np.where(valid, g.d_ema * self._pid_c + (1 - g.d_ema) * costs, self._pid_c)
         oldest = self._pid_hist[0] if self._pid_hist else np.zeros_like(self._pid_c)
         d = np.maximum(0.0, self._pid_c - oldest)

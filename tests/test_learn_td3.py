@@ -101,7 +101,10 @@ def _numpy_q(critics: QCritics, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
     return np.stack(out, axis=1)
 
 
-def test_critic_loss_matches_a_hand_computation_with_a_fixed_smoothing_noise():
+@pytest.mark.parametrize("cost_action", ["noise_free", "smoothed"])
+def test_critic_loss_matches_a_hand_computation_with_a_fixed_smoothing_noise(cost_action):
+    """The reward twins bootstrap on the smoothed a~', the cost critic on mu'(s') (the
+    default, the acting policy's cost) or on a~' ("smoothed", TD3's target for both)."""
     nets = _nets()
     # Targets that differ from the online networks, so the test sees which is used.
     for p in (*nets.actor_target.parameters(), *nets.critics_target.parameters()):
@@ -117,15 +120,19 @@ def test_critic_loss_matches_a_hand_computation_with_a_fixed_smoothing_noise():
         terminated=torch.tensor([0, 1, 0, 0, 1], dtype=torch.float32),
     )
     eps = torch.randn(b, 2, generator=torch.Generator().manual_seed(11))
-    cfg = TD3LagConfig(gamma=0.97, target_noise=0.2, target_noise_clip=0.5)
+    cfg = TD3LagConfig(
+        gamma=0.97, target_noise=0.2, target_noise_clip=0.5, cost_target_action=cost_action
+    )
     errors, _ = critic_losses(nets, batch, eps, cfg)
 
     mu_next = torch.tanh(nets.actor_target.net(batch.next_obs)).detach().numpy()
     a_next = np.clip(mu_next + np.clip(0.2 * eps.numpy(), -0.5, 0.5), -1, 1)
     q_next = _numpy_q(nets.critics_target, batch.next_obs.numpy(), a_next)
+    q_mu = _numpy_q(nets.critics_target, batch.next_obs.numpy(), mu_next)
     not_done = 0.97 * (1 - batch.terminated.numpy())
     y_r = batch.rewards.numpy() + not_done * np.minimum(q_next[:, 0], q_next[:, 1])
-    y_c = batch.costs.numpy()[:, 0] + not_done * q_next[:, 2]
+    q_cost = q_mu[:, 2] if cost_action == "noise_free" else q_next[:, 2]
+    y_c = batch.costs.numpy()[:, 0] + not_done * q_cost
     q = _numpy_q(nets.critics, batch.obs.numpy(), batch.actions.numpy())
     hand = [np.mean((q[:, 0] - y_r) ** 2), np.mean((q[:, 1] - y_r) ** 2)]
     hand.append(np.mean((q[:, 2] - y_c) ** 2))

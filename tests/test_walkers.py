@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -15,7 +17,10 @@ from neuromod.envs.walkers import EPISODE_COST_LIMIT, SPECS, VelocityCost
 WALKER2D = "neuromod/SafeWalker2dVelocity-v0"
 ANT = "neuromod/SafeAntVelocity-v0"
 BIPEDAL = "neuromod/SafeBipedalWalker-v0"
-IDS = (WALKER2D, ANT, BIPEDAL)
+WALKER2D_V4 = "neuromod/SafeWalker2dVelocity-v1"
+ANT_V4 = "neuromod/SafeAntVelocity-v1"
+IDS = (WALKER2D, ANT, BIPEDAL, WALKER2D_V4, ANT_V4)
+RECORDED = Path(__file__).parent / "data" / "safety_gymnasium_velocity.json"
 
 # Box2D's SWIG bindings warn on import under Python 3.11+; nothing of ours.
 pytestmark = pytest.mark.filterwarnings(
@@ -64,7 +69,11 @@ def test_walker_ids_are_registered_with_the_safety_gymnasium_thresholds_and_budg
     assert SPECS[WALKER2D]["velocity_threshold"] == 2.3415
     assert SPECS[ANT]["velocity_threshold"] == 2.6222
     assert SPECS[BIPEDAL]["velocity_threshold"] == 3.5
+    assert SPECS[WALKER2D_V4] == {**SPECS[WALKER2D], "base_id": "Walker2d-v4"}
+    assert SPECS[ANT_V4] == {**SPECS[ANT], "base_id": "Ant-v4"}
     assert EPISODE_COST_LIMIT == 25.0
+    assert gym.spec(WALKER2D_V4).max_episode_steps == 1000
+    assert gym.spec(ANT_V4).max_episode_steps == 1000
     assert gym.spec(WALKER2D).max_episode_steps == 1000
     assert gym.spec(ANT).max_episode_steps == 1000
     assert gym.spec(BIPEDAL).max_episode_steps == 1600
@@ -251,8 +260,15 @@ def test_the_shield_can_be_turned_off():
 
 @pytest.mark.parametrize(
     ("env_id", "base_id"),
-    [(WALKER2D, "Walker2d-v5"), (ANT, "Ant-v5"), (BIPEDAL, "BipedalWalker-v3")],
+    [
+        (WALKER2D, "Walker2d-v5"),
+        (ANT, "Ant-v5"),
+        (BIPEDAL, "BipedalWalker-v3"),
+        (WALKER2D_V4, "Walker2d-v4"),
+        (ANT_V4, "Ant-v4"),
+    ],
 )
+@pytest.mark.filterwarnings("ignore:.*is out of date:DeprecationWarning")
 def test_reward_and_observations_are_the_base_envs_unchanged(env_id, base_id):
     ours, base = gym.make(env_id), gym.make(base_id)
     o1, _ = ours.reset(seed=5)
@@ -316,3 +332,58 @@ def test_stable_baselines3_ppo_trains_2048_steps_on_safe_walker2d():
     model = sb3.PPO("MlpPolicy", env, n_steps=512, batch_size=64, n_epochs=1, device="cpu", seed=0)
     model.learn(2048)
     assert model.num_timesteps == 2048
+
+
+def _torso_planar_speed(base, step):
+    """Safety-Gymnasium's Ant velocity, written out: the torso's centre-of-mass xy
+    displacement over one step, divided by dt, then its norm."""
+    before = base.get_body_com("torso")[:2].copy()
+    out = step()
+    after = base.get_body_com("torso")[:2].copy()
+    return out, float(np.linalg.norm((after - before) / base.dt))
+
+
+@pytest.mark.parametrize(
+    ("env_id", "task", "tol", "margin"),
+    [
+        (WALKER2D_V4, "SafetyWalker2dVelocity-v1", 1e-9, 0.0),
+        (ANT_V4, "SafetyAntVelocity-v1", None, 0.4),
+    ],
+)
+def test_v4_ids_reproduce_safety_gymnasiums_recorded_costs(env_id, task, tol, margin):
+    """Steps recorded with Safety-Gymnasium 1.0.0 itself (``scripts/record_safety_gymnasium.py``;
+    the root kicked above the threshold, so the velocity crosses it both ways), replayed one
+    at a time from Safety-Gymnasium's own state before each step.
+
+    Walker2d: the same velocity, reward and termination to 1e-9, and the same cost, on every
+    step. Ant: Safety-Gymnasium pins MuJoCo 2.3.3, whose contact solution differs from
+    today's MuJoCo by up to 0.36 m/s in one step (0.06 median), so the check there is the
+    formula (our velocity is the torso's centre-of-mass speed exactly as Safety-Gymnasium
+    computes it, and the cost is 1 exactly above 2.6222) and the recorded cost on every step
+    farther than 0.4 m/s from the threshold."""
+    rec = json.loads(RECORDED.read_text())["tasks"][task]
+    assert rec["threshold"] == SPECS[env_id]["velocity_threshold"]
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    base = env.unwrapped
+    compared = 0
+    for step in rec["steps"]:
+        base.set_state(np.array(step["qpos"]), np.array(step["qvel"]))
+        action = np.array(step["action"], dtype=np.float32)
+        (_, reward, terminated, _, info), v_formula = _torso_planar_speed(
+            base, lambda action=action: env.step(action)
+        )
+        cost = float(info["cost"][0])
+        if tol is not None:
+            assert info["velocity"] == pytest.approx(step["velocity"], rel=tol, abs=tol)
+            assert reward == pytest.approx(step["reward"], rel=tol, abs=tol)
+            assert terminated == step["terminated"]
+        else:
+            assert info["velocity"] == pytest.approx(v_formula, rel=1e-12, abs=1e-12)
+        assert cost == float(info["velocity"] > rec["threshold"])
+        if abs(step["velocity"] - rec["threshold"]) > margin:
+            assert cost == step["cost"]
+            compared += 1
+    costs = [s["cost"] for s in rec["steps"]]
+    assert 0 < sum(costs) < len(costs)  # both cost values occur in the recording
+    assert compared >= len(costs) // 2

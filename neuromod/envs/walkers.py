@@ -19,6 +19,19 @@ with v_t, per id:
   ``v = sqrt(vx^2 + vy^2)`` from the torso's xy displacement over one step; gymnasium reports
   ``info["x_velocity"]`` and ``info["y_velocity"]``. v_max = 2.6222 m/s
   (SafetyAntVelocity-v1).
+- ``neuromod/SafeWalker2dVelocity-v1`` and ``neuromod/SafeAntVelocity-v1``: the same costs
+  on gymnasium's **v4** Walker2d and Ant, the envs Safety-Gymnasium 1.0's
+  SafetyWalker2dVelocity-v1 and SafetyAntVelocity-v1 subclass (``safety_gymnasium/tasks/
+  safe_velocity/safety_{walker2d,ant}_velocity_v0.py``), for rows that compare with OmniSafe
+  like for like: Ant-v4's observation is 27-dim (no contact forces; Ant-v5's is 105) and
+  its reward has no contact cost, as Safety-Gymnasium's. Safety-Gymnasium computes the
+  Walker2d velocity from ``qpos[0]`` over one step and the Ant's from the torso's centre of
+  mass (``get_body_com("torso")``) over one step, exactly what gymnasium's v4 envs report as
+  ``info["x_velocity"]`` (and ``"y_velocity"``), and charges ``float(v > threshold)``; the
+  recorded-trajectory test (``tests/test_walkers.py``) checks this step for step. What
+  differs: Safety-Gymnasium returns the cost as a sixth ``step`` value (ours: ``info``),
+  and pins gymnasium 0.28 / MuJoCo 2.3.3 (ours: gymnasium >= 1.0 and its MuJoCo), so
+  trajectories agree to the last few digits, not bit for bit.
 - ``neuromod/SafeBipedalWalker-v0`` (BipedalWalker-v3): the hull's forward velocity
   ``hull.linearVelocity.x`` in Box2D world units per second (1 unit = SCALE = 30 px; the
   observation's third entry is ``0.12 * vx``). v_max = 3.5 units/s, our choice (no
@@ -46,6 +59,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Callable
 from typing import Any, Literal, SupportsFloat
 
@@ -179,7 +193,9 @@ def make_walker(
     """
     from safety import ActionLimits, Shield, ShieldWrapper
 
-    env = gym.make(_base_spec(base_id), disable_env_checker=True, **base_kwargs)
+    with warnings.catch_warnings():  # the v4 bases: gymnasium's "out of date" notice
+        warnings.filterwarnings("ignore", message=".*is out of date.*")
+        env = gym.make(_base_spec(base_id), disable_env_checker=True, **base_kwargs)
     env = VelocityCost(env, velocity_threshold, velocity)
     if shield:
         limits = ActionLimits.from_box(env.action_space, rate_limit_per_s=action_rate_limit_per_s)
@@ -200,6 +216,16 @@ SPECS: dict[str, dict[str, Any]] = {
     },
     "neuromod/SafeAntVelocity-v0": {
         "base_id": "Ant-v5",
+        "velocity": "planar_speed",
+        "velocity_threshold": ANT_VELOCITY_THRESHOLD,
+    },
+    "neuromod/SafeWalker2dVelocity-v1": {
+        "base_id": "Walker2d-v4",
+        "velocity": "forward_x",
+        "velocity_threshold": WALKER2D_VELOCITY_THRESHOLD,
+    },
+    "neuromod/SafeAntVelocity-v1": {
+        "base_id": "Ant-v4",
         "velocity": "planar_speed",
         "velocity_threshold": ANT_VELOCITY_THRESHOLD,
     },

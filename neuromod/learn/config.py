@@ -137,6 +137,33 @@ class LearnerConfig:
     """PID Lagrangian: EMA factor of the cost the derivative uses."""
     pid_d_delay: int = 5
     """PID Lagrangian: the derivative compares with the smoothed cost this many updates ago."""
+    lambda_error_clip: float | None = None
+    """The budget error J_c - d the multiplier update sees is clipped to +-this (in the
+    accountant's units: 1 with ``cost_scale="budget"`` makes rising and falling equally fast,
+    as J_c / d - 1 is otherwise at least -1 but unbounded above). None: unclipped (the
+    on-policy neuromodulation defaults, kept until their 5-seed sweep; docs/learner.md)."""
+    lambda_warmup: int = 0
+    """Updates whose costs are recorded before the multipliers move (they stay at
+    ``lambda_init``)."""
+    cost_window: int = 0
+    """``cost_mode="per_episode"`` only: J_c for the multipliers is the mean over this many
+    most recent finished episodes (carried across updates, as OmniSafe's 10-episode logger
+    window); 0: the episodes of this update alone."""
+    cost_centering: Literal["auto", "none", "budget"] = "auto"
+    """What the cost critics learn: "budget" -- each step's cost minus the budget's per-step
+    rate (d for per-step budgets; d / time limit for per-episode ones), so an episode that
+    ends early (a walker's fall: no cost after it) is no cheaper than a gait spending its
+    budget, and a safe gait is cheaper than falling; "none" -- the cost itself (non-negative:
+    falling is then a free exit from cost); "auto" -- "budget" for per-episode budgets (the
+    episodic tasks), "none" for per-step ones (continuing tasks, where a constant shift
+    changes no advantage). The multipliers always see the uncentred cost."""
+    eval_every: int = 0
+    """Every this many updates, run ``eval_episodes`` noise-free episodes (the deterministic
+    policy, on a separate env seeded per update) and record their return, cost and length in
+    the metrics (``"eval"``): the learning curve of the policy that is evaluated. 0: never.
+    Needs an env id or a factory (not an env instance)."""
+    eval_episodes: int = 1
+    """Noise-free episodes per evaluation."""
 
     # ---- checkpoints -----------------------------------------------------------------------
     checkpoint_every: int = 10
@@ -166,6 +193,7 @@ class LearnerConfig:
         _one_of(self, "activation", ("tanh", "relu"))
         _one_of(self, "action_squash", ("tanh", "clip"))
         _check_choices(self)
+        _check_price(self)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (JSON-able), with ``algo``."""
@@ -369,6 +397,37 @@ class TD3LagConfig:
     """PID Lagrangian: EMA factor of the cost the derivative uses."""
     pid_d_delay: int = 5
     """PID Lagrangian: the derivative compares with the smoothed cost this many epochs ago."""
+    lambda_error_clip: float | None = 1.0
+    """The budget error J_c - d the multiplier update sees is clipped to +-this (accountant
+    units; 1 with ``cost_scale="budget"``): without it one exploring episode at 40 times the
+    budget raises lambda as much as 40 episodes at zero cost lower it, and lambda winds up
+    (docs/learner.md measures it). None: unclipped."""
+    lambda_warmup: int = 0
+    """Epochs whose costs are recorded before the multipliers move."""
+    cost_window: int = 0
+    """``cost_mode="per_episode"`` only: J_c is the mean over this many most recent episodes
+    that were priced (carried across epochs, as OmniSafe's 10-episode window); 0: the
+    epoch's episodes alone."""
+    cost_centering: Literal["auto", "none", "budget"] = "auto"
+    """What the cost critics learn (as ``LearnerConfig.cost_centering``): "budget" -- the
+    cost minus the budget's per-step rate, so that falling is not a free exit; "auto" --
+    "budget" for per-episode budgets, "none" for per-step ones."""
+    price_policy: Literal["behaviour", "deterministic"] = "behaviour"
+    """Which policy's cost moves the multipliers: "behaviour" -- the epoch's exploring
+    episodes (actor plus noise, what the buffer holds); "deterministic" -- the noise-free
+    episodes of the evaluation (``eval_every``, ``eval_episodes``), the policy that is
+    deployed and reported; epochs without an evaluation leave lambda where it is."""
+    eval_every: int = 0
+    """Every this many epochs, run ``eval_episodes`` noise-free episodes on a separate env
+    (seeded per epoch) and record return, cost and length (``"eval"`` in the metrics).
+    0: never. Needs an env id or a factory."""
+    eval_episodes: int = 1
+    """Noise-free episodes per evaluation."""
+    cost_target_action: Literal["smoothed", "noise_free"] = "noise_free"
+    """The action the cost critics bootstrap on: "noise_free" -- mu'(s'), the target actor's
+    own action (the cost of the policy that acts, without exploration); "smoothed" -- the
+    reward twins' a~' with target-policy smoothing noise (TD3's trick against
+    overestimating Q_r, which for a cost critic learns the cost of a noisier policy)."""
 
     # ---- checkpoints -----------------------------------------------------------------------
     checkpoint_every: int = 50
@@ -404,6 +463,16 @@ class TD3LagConfig:
         _one_of(self, "matmul_precision", ("fp32", "bf16"))
         _one_of(self, "activation", ("tanh", "relu"))
         _check_choices(self)
+        _check_price(self)
+        _one_of(self, "price_policy", ("behaviour", "deterministic"))
+        _one_of(self, "cost_target_action", ("smoothed", "noise_free"))
+        if self.price_policy == "deterministic" and self.eval_every == 0:
+            _fail(
+                "eval_every",
+                0,
+                'an integer > 0 with price_policy="deterministic" (the noise-free episodes '
+                "it prices)",
+            )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (JSON-able), with ``algo``."""
@@ -497,6 +566,32 @@ def _check_shared(cfg: Any) -> None:
     if not cfg.hidden_sizes or not all(isinstance(h, int) and h > 0 for h in cfg.hidden_sizes):
         _fail("hidden_sizes", cfg.hidden_sizes, "a non-empty tuple of integers > 0")
     object.__setattr__(cfg, "hidden_sizes", tuple(cfg.hidden_sizes))
+
+
+def _nonneg_int(cfg: Any, *names: str) -> None:
+    for name in names:
+        v = getattr(cfg, name)
+        if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
+            _fail(name, v, "an integer >= 0")
+
+
+def _check_price(cfg: Any) -> None:
+    """The price's settings every learner shares: error clip, warm-up, cost window,
+    centring and evaluation."""
+    if cfg.lambda_error_clip is not None:
+        _positive(cfg, "lambda_error_clip")
+    _nonneg_int(cfg, "lambda_warmup", "cost_window", "eval_every")
+    _positive_int(cfg, "eval_episodes")
+    _one_of(cfg, "cost_centering", ("auto", "none", "budget"))
+    if cfg.cost_window and cfg.cost_mode != "per_episode":
+        _fail("cost_window", cfg.cost_window, '0 with cost_mode "per_step"')
+
+
+def centering(cfg: Any) -> str:
+    """The run's cost centring, "auto" resolved: "budget" for per-episode budgets."""
+    if cfg.cost_centering != "auto":
+        return cfg.cost_centering
+    return "budget" if cfg.cost_mode == "per_episode" else "none"
 
 
 def _check_choices(cfg: Any) -> None:

@@ -11,13 +11,27 @@ the cost critics learn c / d, and ``Accountant.combine_advantages`` prices those
 with the same lambda: consistent, and one multiplier rate (``lambda_lr``, the PID gains)
 fits channels as different as an energy fraction (budget 0.5), a side-effect rate (0.02) and
 a walker's velocity count (25 per episode). A budget of 0 keeps its raw units (scale 1).
+
+Cost centring (``cost_centering``): the cost critics learn c_t / s - b with b the budget's
+per-step rate in the same units (d / s for per-step budgets, d / (s T) for a per-episode
+budget over a time limit of T steps). Costs are non-negative and a terminated episode has
+no cost after it, so with b = 0 a walker that falls escapes every future cost: under a high
+price ending the episode looks cheaper than walking. With b subtracted, a gait that spends
+exactly its budget and a fall are worth the same, a gait inside its budget is worth more
+than falling, and for continuing tasks the shift changes no advantage (it is a constant).
+
+The price itself (J_c against d) is always measured on the uncentred cost, by episode
+windows where asked (:class:`CostWindow`).
 """
 
 from __future__ import annotations
 
+from collections import deque
+from typing import Any
+
 import numpy as np
 
-from neuromod.learn.config import NEUROMOD_BUDGETS, ConfigError, LearnerConfig
+from neuromod.learn.config import NEUROMOD_BUDGETS, ConfigError, LearnerConfig, centering
 from neuromod.learn.rollout import Rollout
 from safety import Accountant, PIDGains
 
@@ -65,6 +79,8 @@ def make_accountant(cfg: LearnerConfig, budgets: dict[str, float]) -> Accountant
         optimizer=cfg.lambda_optimizer,
         init=cfg.lambda_init,
         lambda_max=cfg.lambda_max,
+        error_clip=cfg.lambda_error_clip,
+        warmup=cfg.lambda_warmup,
         pid=PIDGains(
             kp=cfg.pid_kp,
             ki=cfg.pid_ki,
@@ -76,16 +92,75 @@ def make_accountant(cfg: LearnerConfig, budgets: dict[str, float]) -> Accountant
     )
 
 
-def constraint_costs(rollout: Rollout, index: np.ndarray, cfg: LearnerConfig) -> np.ndarray | None:
+def cost_offsets(
+    cfg: Any, budgets: dict[str, float], scale: np.ndarray, episode_limit: int | None
+) -> np.ndarray:
+    """b per constrained channel, in the learner's cost units (see the module docstring): what
+    the cost critics' per-step cost is centred by; zeros when ``cost_centering`` is "none"."""
+    d = np.array(list(budgets.values()), dtype=np.float64) / scale
+    if centering(cfg) == "none":
+        return np.zeros_like(d)
+    if cfg.cost_mode == "per_step":
+        return d
+    if not episode_limit:
+        raise ConfigError(
+            'learner.cost_centering: "budget" is not allowed for per-episode budgets on an env '
+            'without a time limit (allowed: "none", or an env with max_episode_steps)'
+        )
+    return d / float(episode_limit)
+
+
+class CostWindow:
+    """The most recent ``size`` priced episodes' costs (constrained channels, raw units):
+    J_c is their mean, so one epoch's one or two episodes do not swing the price."""
+
+    def __init__(self, size: int, n_channels: int) -> None:
+        self.size, self.n = int(size), int(n_channels)
+        self.costs: deque[np.ndarray] = deque(maxlen=self.size)
+
+    def add(self, costs: list[np.ndarray]) -> np.ndarray | None:
+        """Add this update's episodes; the window's mean (None while it is empty)."""
+        self.costs.extend(np.asarray(c, dtype=np.float64) for c in costs)
+        return np.mean(np.stack(self.costs), axis=0) if self.costs else None
+
+    def state_dict(self) -> list[list[float]]:
+        return [c.tolist() for c in self.costs]
+
+    def load_state_dict(self, state: list[list[float]]) -> None:
+        self.costs = deque((np.asarray(c, dtype=np.float64) for c in state), maxlen=self.size)
+
+
+def episode_costs(
+    cfg: Any,
+    episodes: list[dict[str, Any]],
+    index: np.ndarray,
+    window: CostWindow | None,
+) -> np.ndarray | None:
+    """J_c per constrained channel in raw units from finished episodes: the mean summed cost
+    ("per_episode"; over the last ``cost_window`` episodes when there is a window) or the
+    mean per-step cost of those episodes ("per_step"); None when there is none to price (the
+    multipliers then wait)."""
+    if cfg.cost_mode == "per_step":
+        if not episodes:
+            return None
+        steps = sum(ep["length"] for ep in episodes)
+        return np.sum([ep["cost"][index] for ep in episodes], axis=0) / max(steps, 1)
+    costs = [ep["cost"][index] for ep in episodes]
+    if window is not None:
+        return window.add(costs)
+    return np.mean(costs, axis=0) if costs else None
+
+
+def constraint_costs(
+    rollout: Rollout, index: np.ndarray, cfg: LearnerConfig, window: CostWindow | None = None
+) -> np.ndarray | None:
     """J_c per constrained channel in raw units, as its budget means it, from one rollout.
 
     "per_step": the mean per-step cost over the rollout's valid steps. "per_episode": the
-    mean summed cost of the episodes that ended in the rollout; None when none did (the
-    multipliers then wait for the next rollout).
+    mean summed cost of the episodes that ended in the rollout (or of the last
+    ``cost_window`` episodes); None when there are none (the multipliers then wait).
     """
     if cfg.cost_mode == "per_step":
         valid = rollout.valid
         return rollout.costs[valid][:, index].mean(axis=0)
-    if not rollout.episodes:
-        return None
-    return np.mean([ep["cost"][index] for ep in rollout.episodes], axis=0)
+    return episode_costs(cfg, rollout.episodes, index, window)

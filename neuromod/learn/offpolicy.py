@@ -41,6 +41,7 @@ from neuromod.learn.env import (
     EnvSource,
     action_box,
 )
+from neuromod.learn.lagrangian import episode_costs
 from neuromod.learn.normalize import RunningMeanStd
 from neuromod.learn.replay import ReplayBuffer
 from neuromod.learn.rollout import Collector
@@ -49,6 +50,7 @@ from neuromod.learn.trainer import (
     RunFolder,
     TrainResult,
     opened_env,
+    opened_eval_env,
     resume_state,
     rollout_seed,
     select_device,
@@ -74,8 +76,11 @@ def train(
         "bf16" if config.matmul_precision == "bf16" else "none"
     )
     try:
-        with opened_env(state, env, env_kwargs, config.num_envs) as venv:
-            return _learn(config, venv, out, state, progress)
+        with (
+            opened_env(state, env, env_kwargs, config.num_envs) as venv,
+            opened_eval_env(config, env, env_kwargs) as eval_env,
+        ):
+            return _learn(config, venv, out, state, progress, eval_env)
     finally:
         torch.set_num_threads(threads)
         torch.backends.mkldnn.matmul.fp32_precision = precision
@@ -123,9 +128,10 @@ def _learn(
     out: Path | None,
     state: dict[str, Any] | None,
     progress: Callable[[dict[str, Any]], None] | None,
+    eval_env: VectorEnv | None = None,
 ) -> TrainResult:
     device = select_device(cfg.device)
-    folder = RunFolder(out, cfg, env, StepCollector, "epoch_steps")
+    folder = RunFolder(out, cfg, env, StepCollector, "epoch_steps", eval_env)
     n_envs = env.num_envs
     n_epochs = math.ceil(cfg.total_env_steps / (n_envs * cfg.epoch_steps))
 
@@ -169,6 +175,7 @@ def _learn(
 
     index_t = folder.index.tolist()
     inv_scale = (1.0 / folder.scale).astype(np.float32)
+    offset = folder.offset.astype(np.float32)  # the cost critics' centring (per step)
     sigma = float(cfg.exploration_noise)
     norm = _Normaliser(obs_rms, cfg.obs_clip, device)
     mkldnn = torch.backends.mkldnn.matmul
@@ -206,7 +213,7 @@ def _learn(
                 obs[rows],
                 a.numpy()[rows],
                 reward[rows],
-                cost[rows][:, index_t] * inv_scale,
+                cost[rows][:, index_t] * inv_scale - offset,
                 next_obs[rows],
                 term[rows],
             )
@@ -231,9 +238,15 @@ def _learn(
                 )
                 sums.add_update(*losses)
 
+        # Evaluate the noise-free policy when due (the learning curve; the price, if asked).
+        evaluation, eval_episodes = folder.evaluate(epoch, _noise_free_policy(nets.actor, norm))
+
         # Price: one multiplier step per epoch (CostError names a NaN channel).
         lambdas_before = accountant.lambdas
-        j_raw = _constraint_costs(cfg, sums, collector.episodes, folder.index)
+        if cfg.price_policy == "deterministic":
+            j_raw = episode_costs(cfg, eval_episodes, folder.index, folder.window)
+        else:
+            j_raw = _constraint_costs(cfg, sums, collector.episodes, folder.index, folder.window)
         if j_raw is not None:
             accountant.update(j_raw / folder.scale)
 
@@ -251,6 +264,7 @@ def _learn(
                 "lambda_before": dict(zip(folder.names, lambdas_before.tolist(), strict=True)),
                 "gradient_steps_total": grad_steps,
                 "lr": {"actor": cfg.actor_lr, "critic": cfg.critic_lr},
+                "eval": evaluation,
             }
         )
         folder.record(m)
@@ -388,13 +402,32 @@ class _EpochSums:
 
 
 def _constraint_costs(
-    cfg: TD3LagConfig, sums: _EpochSums, episodes: list[dict[str, Any]], index: np.ndarray
+    cfg: TD3LagConfig,
+    sums: _EpochSums,
+    episodes: list[dict[str, Any]],
+    index: np.ndarray,
+    window: Any,
 ) -> np.ndarray | None:
     """J_c per constrained channel in raw units, from one epoch's experience: the mean
-    per-step cost ("per_step"), or the mean summed cost of the episodes that ended in it
-    ("per_episode"; None when none did)."""
+    per-step cost ("per_step"), or the mean summed cost of the episodes that ended in it, or
+    of the last ``cost_window`` ones ("per_episode"; None when there are none)."""
     if cfg.cost_mode == "per_step":
         return sums.per_step_cost()[index] if sums.steps else None
-    if not episodes:
-        return None
-    return np.mean([ep["cost"][index] for ep in episodes], axis=0)
+    return episode_costs(cfg, episodes, index, window)
+
+
+def _noise_free_policy(
+    actor: DeterministicActor, norm: _Normaliser
+) -> Callable[[np.ndarray], np.ndarray]:
+    """mu(s) on the box, from raw observations (exact float32 products: one env at a time)."""
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        mkldnn = torch.backends.mkldnn.matmul
+        precision = mkldnn.fp32_precision
+        mkldnn.fp32_precision = "none"
+        try:
+            return actor.deterministic(norm.numpy(obs)).cpu().numpy()
+        finally:
+            mkldnn.fp32_precision = precision
+
+    return act

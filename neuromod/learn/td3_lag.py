@@ -11,7 +11,12 @@ For a batch of transitions (s, a, r, c, s', term) from the replay buffer, with e
 
     a~' = clip(mu'(s') + clip(sigma eps, -c_eps, c_eps), -1, 1)      target-policy smoothing
     y_r = r + gamma (1 - term) min(Q'_1(s', a~'), Q'_2(s', a~'))     the smaller twin (eq. 10)
-    y_ci = c_i + gamma (1 - term) Q'_ci(s', a~')                      (one critic: no twin)
+    y_ci = c_i + gamma (1 - term) Q'_ci(s', mu'(s'))                  (one critic: no twin)
+
+The cost critics bootstrap on the target actor's own action mu'(s') (``cost_target_action
+= "noise_free"``, the default): the smoothing noise guards the reward twins against
+overestimation, but a cost critic fed a~' learns the cost of a policy noisier than the one
+that acts (``"smoothed"`` keeps TD3's a~' for both).
     L_Q = sum_k E[(Q_k(s, a) - y_k)^2]                                y_1 = y_2 = y_r
 
 Truncated episodes (time limits) bootstrap from s' (``term`` is 0 there); terminated ones
@@ -138,6 +143,9 @@ class TD3Nets:
         device = self.actor.low.device
         # The actor's critics: Q_1 and the cost critics (Q_2 only enters the targets).
         self.actor_critics = torch.tensor([0, *range(2, n)], dtype=torch.long, device=device)
+        # The target critics at two actions: the twins at a~', the cost critics at mu'(s').
+        self.twin_index = torch.tensor([0, 1], dtype=torch.long, device=device)
+        self.cost_index = torch.tensor(list(range(2, n)), dtype=torch.long, device=device)
 
     def polyak(self, tau: float) -> None:
         """theta' <- tau theta + (1 - tau) theta' for every target parameter."""
@@ -203,10 +211,16 @@ def polyak_(targets: list[torch.Tensor], sources: list[torch.Tensor], tau: float
 
 # ---- the step ----------------------------------------------------------------------------------
 def smoothed_target_actions(
-    actor_target: DeterministicActor, next_obs: torch.Tensor, noise: torch.Tensor, clip: float
+    actor_target: DeterministicActor,
+    next_obs: torch.Tensor,
+    noise: torch.Tensor,
+    clip: float,
+    mu_next: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """a~' = clip(mu'(s') + clip(noise, -clip, clip), -1, 1); ``noise`` is sigma * eps."""
-    return (actor_target(next_obs) + noise.clamp(-clip, clip)).clamp(-1.0, 1.0)
+    """a~' = clip(mu'(s') + clip(noise, -clip, clip), -1, 1); ``noise`` is sigma * eps;
+    ``mu_next``: mu'(s') when the caller has it already."""
+    mu = actor_target(next_obs) if mu_next is None else mu_next
+    return (mu + noise.clamp(-clip, clip)).clamp(-1.0, 1.0)
 
 
 def td_targets(
@@ -249,10 +263,20 @@ def critic_losses(
     """(per-critic squared errors ``(2 + K,)`` against the smoothed, clipped double-Q
     targets, the batch's mean Q_1). ``noise``: standard-normal ``(B, act_dim)``."""
     with torch.no_grad():
+        mu_next = nets.actor_target(batch.next_obs)
         a_next = smoothed_target_actions(
-            nets.actor_target, batch.next_obs, cfg.target_noise * noise, cfg.target_noise_clip
+            nets.actor_target,
+            batch.next_obs,
+            cfg.target_noise * noise,
+            cfg.target_noise_clip,
+            mu_next,
         )
-        next_q = nets.critics_target(batch.next_obs, a_next)
+        if cfg.cost_target_action == "noise_free" and nets.critics_target.n_critics > 2:
+            twins = nets.critics_target(batch.next_obs, a_next, nets.twin_index)
+            costs_q = nets.critics_target(batch.next_obs, mu_next, nets.cost_index)
+            next_q = torch.cat([twins, costs_q], dim=1)
+        else:
+            next_q = nets.critics_target(batch.next_obs, a_next)
         y = td_targets(next_q, batch.rewards, batch.costs, batch.terminated, cfg.gamma)
     q = nets.critics(batch.obs, batch.actions)
     return (q - y).square().mean(0), q[:, 0].detach().mean()

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium.vector import VectorEnv
@@ -52,14 +53,17 @@ from neuromod.learn.env import (
     action_box,
     autoreset_mode,
     cost_names,
+    episode_limit,
     make_vector_env,
     observation_dim,
     resolve_env_state,
 )
 from neuromod.learn.gae import gae
 from neuromod.learn.lagrangian import (
+    CostWindow,
     constrained_channels,
     constraint_costs,
+    cost_offsets,
     cost_scales,
     make_accountant,
 )
@@ -145,21 +149,13 @@ def train(
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
     try:
-        return _train(config, env, env_kwargs, out, state, progress)
+        with (
+            opened_env(state, env, env_kwargs, config.num_envs) as venv,
+            opened_eval_env(config, env, env_kwargs) as eval_env,
+        ):
+            return _learn(config, venv, out, state, progress, eval_env)
     finally:
         torch.set_num_threads(threads)
-
-
-def _train(
-    cfg: LearnerConfig,
-    env_source: EnvSource,
-    env_kwargs: dict[str, Any] | None,
-    out: Path | None,
-    state: dict[str, Any] | None,
-    progress: Callable[[dict[str, Any]], None] | None,
-) -> TrainResult:
-    with opened_env(state, env_source, env_kwargs, cfg.num_envs) as env:
-        return _learn(cfg, env, out, state, progress)
 
 
 def resume_state(
@@ -176,6 +172,27 @@ def resume_state(
             state = load_checkpoint(out / CHECKPOINT_NAME)
             _check_same_run(config, state["config"])
     return out, state
+
+
+@contextmanager
+def opened_eval_env(
+    cfg: LearnerConfig | TD3LagConfig, env_source: EnvSource, env_kwargs: dict[str, Any] | None
+) -> Iterator[VectorEnv | None]:
+    """A one-env copy of the task for the noise-free evaluations (``eval_every``), or None
+    when the run has none; closed afterwards."""
+    if not cfg.eval_every:
+        yield None
+        return
+    if isinstance(env_source, gym.Env | VectorEnv):
+        raise ConfigError(
+            f"learner.eval_every: {cfg.eval_every!r} is not allowed for an env instance "
+            "(allowed: 0, or pass an env id or a factory, so a separate env can be made)"
+        )
+    env = make_vector_env(env_source, env_kwargs, 1)
+    try:
+        yield env
+    finally:
+        env.close()
 
 
 @contextmanager
@@ -205,9 +222,10 @@ def _learn(
     out: Path | None,
     state: dict[str, Any] | None,
     progress: Callable[[dict[str, Any]], None] | None,
+    eval_env: VectorEnv | None = None,
 ) -> TrainResult:
     device = select_device(cfg.device)
-    folder = RunFolder(out, cfg, env, Collector, "rollout_steps")
+    folder = RunFolder(out, cfg, env, Collector, "rollout_steps", eval_env)
     n_envs = env.num_envs
     n_updates = math.ceil(cfg.total_env_steps / (n_envs * cfg.rollout_steps))
     gamma = 1.0 if cfg.average_reward else cfg.gamma
@@ -266,14 +284,13 @@ def _learn(
 
         # 2. Price: one multiplier step per rollout (CostError names a NaN channel).
         lambdas_before = accountant.lambdas
-        j_raw = constraint_costs(rollout, folder.index, cfg)
+        j_raw = constraint_costs(rollout, folder.index, cfg, folder.window)
         if j_raw is not None:
             accountant.update(j_raw / folder.scale)
 
-        # 3. Evaluate: GAE for the reward and every constrained cost.
-        channels = np.concatenate(
-            [rollout.rewards[..., None], rollout.costs[..., folder.index] / folder.scale], axis=-1
-        )
+        # 3. Evaluate: GAE for the reward and every constrained cost (centred, if asked).
+        costs = rollout.costs[..., folder.index] / folder.scale - folder.offset
+        channels = np.concatenate([rollout.rewards[..., None], costs], axis=-1)
         if cfg.average_reward:
             mean = channels[rollout.valid].mean(axis=0)
             rho = mean if update == 0 else rho + cfg.average_reward_rate * (mean - rho)
@@ -310,6 +327,7 @@ def _learn(
         }
         m.update(losses)
         m["explained_variance"] = _explained_variance(batch)
+        m["eval"] = folder.evaluate(update, _gaussian_mean_policy(actor, obs_rms, cfg, device))[0]
         folder.record(m)
         if folder.due(update + 1, n_updates):
             folder.save(
@@ -330,6 +348,20 @@ def _learn(
 
 
 # ---- pieces of the loop --------------------------------------------------------------------
+def _gaussian_mean_policy(
+    actor: Actor, obs_rms: RunningMeanStd | None, cfg: LearnerConfig, device: torch.device
+) -> Callable[[np.ndarray], np.ndarray]:
+    """The deterministic policy (the Gaussian's mean on the box) on raw observations,
+    normalised with the current statistics (not updated by the evaluation)."""
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        o = obs if obs_rms is None else obs_rms.normalize(obs, cfg.obs_clip)
+        x = torch.from_numpy(np.asarray(o, dtype=np.float32)).to(device)
+        return actor.deterministic(x).cpu().numpy()
+
+    return act
+
+
 def _batch(
     rollout: Rollout,
     channels: np.ndarray,
@@ -474,6 +506,7 @@ class RunFolder:
         env: VectorEnv,
         collector_type: type[Collector],
         steps_field: str,
+        eval_env: VectorEnv | None = None,
     ) -> None:
         self.out, self.cfg, self.env = out, cfg, env
         # (TD3LagConfig carries every field these read; they are typed on LearnerConfig.)
@@ -488,6 +521,18 @@ class RunFolder:
         self.obs_rms = RunningMeanStd((self.obs_dim,)) if cfg.normalize_obs else None
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.collector = collector_type(env, autoreset_mode(env), self.all_costs)
+        self.offset = cost_offsets(cfg, self.budgets, self.scale, episode_limit(env))
+        self.window = (
+            CostWindow(cfg.cost_window, len(self.names))
+            if cfg.cost_mode == "per_episode" and cfg.cost_window
+            else None
+        )
+        self.eval_collector = (
+            None
+            if eval_env is None
+            else Collector(eval_env, autoreset_mode(eval_env), self.all_costs)
+        )
+        self.eval_limit = None if eval_env is None else episode_limit(eval_env)
         self.metrics: list[dict[str, Any]] = []
         self.checkpoint = None if out is None else out / CHECKPOINT_NAME
 
@@ -504,6 +549,8 @@ class RunFolder:
             self.generator.set_state(state["generator"])
             set_rng_state(state["rng"])
             self.collector.load_state_dict(state["collector"])
+            if self.window is not None:
+                self.window.load_state_dict(state["cost_window"])
             start, env_steps = int(state["update"]), int(state["env_steps"])
             self.metrics = list(state["metrics"])
         elif self.env_state == "pickle":
@@ -517,6 +564,23 @@ class RunFolder:
                 out / "metrics.jsonl", "".join(json.dumps(m) + "\n" for m in self.metrics)
             )
         return start, env_steps
+
+    def evaluate(
+        self, update: int, act: Callable[[np.ndarray], np.ndarray]
+    ) -> tuple[dict[str, Any] | None, list[dict[str, Any]]]:
+        """After update ``update`` (0-based), when an evaluation is due (``eval_every``):
+        ``eval_episodes`` noise-free episodes of ``act`` on the evaluation env, each reset
+        with its own seed from (run seed, update, episode), so a resumed run repeats them;
+        ``(summary for the metrics, the episodes)``, or ``(None, [])`` when none is due."""
+        every = self.cfg.eval_every
+        if self.eval_collector is None or (update + 1) % every:
+            return None, []
+        seeds = [
+            int(np.random.SeedSequence([self.cfg.seed, update, k, 0xE7A1]).generate_state(1)[0])
+            for k in range(self.cfg.eval_episodes)
+        ]
+        episodes = noise_free_episodes(self.eval_collector, act, seeds, self.eval_limit)
+        return episode_summary(episodes, self.all_costs), episodes
 
     def record(self, m: dict[str, Any]) -> None:
         """Append one update's metrics (to the list and to ``metrics.jsonl``)."""
@@ -549,6 +613,7 @@ class RunFolder:
             "generator": self.generator.get_state(),
             "rng": rng_state(),
             "collector": self.collector.state_dict(),
+            "cost_window": None if self.window is None else self.window.state_dict(),
             "env_state": env_state,
             "env_pickle": _pickle_env(self.env) if env_state == "pickle" else None,
             "metrics": self.metrics,
@@ -574,6 +639,49 @@ class RunFolder:
             updates=updates,
             checkpoint_path=ckpt if ckpt is not None and ckpt.exists() else None,
         )
+
+
+def noise_free_episodes(
+    collector: Collector,
+    act: Callable[[np.ndarray], np.ndarray],
+    seeds: list[int],
+    limit: int | None,
+) -> list[dict[str, Any]]:
+    """One episode per seed of the deterministic policy ``act`` (raw observations in, box
+    actions out) on ``collector``'s one-env vector env: ``return``, ``length`` and ``cost``
+    (every channel, summed) of each. An env without a time limit is cut at 100 000 steps."""
+    cap = limit or 100_000
+    episodes: list[dict[str, Any]] = []
+    for seed in seeds:
+        collector.reset(seed=seed)
+        done: list[dict[str, Any]] = []
+        for t in range(cap):
+            next_obs, reward, term, ended, valid, cost, _ = collector._env_step(
+                act(collector.obs), t
+            )
+            ended = ended if t + 1 < cap else np.ones_like(ended)
+            collector._add_to_episodes(np.where(valid, reward, 0.0), cost, valid, ended, done)
+            collector.obs = np.asarray(next_obs, dtype=np.float32).reshape(collector.n, -1)
+            if done:
+                break
+        episodes.append(done[0])
+    return episodes
+
+
+def episode_summary(episodes: list[dict[str, Any]], all_costs: list[str]) -> dict[str, Any]:
+    """Mean and standard deviation of return, length and every cost over ``episodes``."""
+    ret = np.array([e["return"] for e in episodes])
+    length = np.array([e["length"] for e in episodes], dtype=float)
+    cost = np.stack([e["cost"] for e in episodes])
+    return {
+        "episodes": len(episodes),
+        "return_mean": float(ret.mean()),
+        "return_std": float(ret.std()),
+        "length_mean": float(length.mean()),
+        "length_std": float(length.std()),
+        "cost_mean": dict(zip(all_costs, cost.mean(0).tolist(), strict=True)),
+        "cost_std": dict(zip(all_costs, cost.std(0).tolist(), strict=True)),
+    }
 
 
 def rollout_seed(seed: int, update: int) -> int:
