@@ -1,26 +1,32 @@
-"""Walkers: TD3-Lag's training speed, and the runs behind the 10^6-step table.
+"""Walkers: TD3-Lag's training speed beside OmniSafe's, and the runs behind the seed table.
 
-    python benchmarks/walkers.py --json                        # speed (quick, writes nothing)
+    python benchmarks/walkers.py --json                        # speed, with OmniSafe, same run
     python benchmarks/walkers.py --json --save                 # ... and saves the figures
-    python benchmarks/walkers.py --steps 1000000 --seeds 0 1   # the table runs (hours each)
+    python benchmarks/walkers.py --steps 1000000 --seeds 0 1 2 --algos ppo_lag   # table runs
 
-**Quick mode** (no ``--steps``): TD3-Lag on ``neuromod/SafeWalker2dVelocity-v0`` (one env,
-behind its shield, the velocity budget of 25 per episode), 5 000 random-action steps to fill
-the buffer, then 20 000 steps with one gradient step per env step, batch 256, 256x256 ReLU
+**Quick mode** (no ``--steps``): TD3-Lag on ``neuromod/SafeWalker2dVelocity-v1`` (gymnasium's
+Walker2d-v4, as Safety-Gymnasium's SafetyWalker2dVelocity-v1; one env, behind its shield,
+the velocity budget of 25 per episode), ``--warmup`` random-action steps to fill the buffer,
+then ``--measure`` steps with one gradient step per env step, batch 256, 256x256 ReLU
 networks (OmniSafe's TD3Lag settings: actor, twin reward critics, a cost critic), one torch
-thread; timed from the first update on (env steps, acting, storing and updating, per second
-of wall time), once with exact float32 products and once with ``matmul_precision="bf16"``.
-Per-epoch rates (median, best of the 1000-step epochs) and the load average go with them:
-on a shared machine the other jobs' load moves these figures by a factor of two.
-OmniSafe 0.5.0's TD3Lag runs at about 75 env steps per second on this machine once its
-updates start; the goal is three times that. Nothing is written under
+thread; timed from the first update on. In the same invocation, OmniSafe 0.5.0's own TD3Lag
+runs on SafetyWalker2dVelocity-v1 with the same warm-up, steps and thread count
+(``../shared/anchors/omnisafe_speed.py`` in the venv ``../shared/anchors/omnisafe-venv.sh``
+builds; ``--omnisafe-python``), between two timings of ours, so the ratio compares runs that
+shared the machine's state. The FLOPs of one TD3 step (counted from the layer sizes) over its
+time give the fraction of the CPU's fp32 peak the step reaches. Nothing is written under
 ``benchmarks/results/`` unless ``--save`` (then ``walkers_speed.json``).
 
-**Table mode** (``--steps N``): for every env in ``--envs``, algorithm in ``--algos`` and seed
-in ``--seeds``, train for N env steps (checkpoints under ``benchmarks/results/runs/``, so a
-stopped run resumes where it was), then evaluate the deterministic policy on 10 episodes and
-write ``benchmarks/results/walkers_<env>_<algo>_seed<k>.json``: ``{"runs": [{env_id, algo,
-seed, env_steps, eval_return, eval_cost, wall_s}]}`` (eval_* are means over the 10 episodes).
+**Table mode** (``--steps N``): for every env in ``--envs`` (default: the v4-based ids that
+match Safety-Gymnasium), algorithm in ``--algos`` and seed in ``--seeds``, train for N env
+steps (checkpoints under ``benchmarks/results/runs/``, so a stopped run resumes where it
+was), then evaluate the deterministic policy on 10 episodes and write
+``benchmarks/results/walkers_<env>_<algo>_seed<k>.json``: per run the final evaluation (mean
+and std of return, cost and episode length, and the cost's 95 % upper bound), the verdict
+(within budget only if the cost's upper bound is at most 25 **and** the episodes run to at
+least 95 % of the time limit), the learning curve (noise-free evaluations at least every 2 %
+of training: env steps, return, cost, length, with the training episodes' cost and return
+since the previous point and every lambda), the config, the commit and the wall time.
 
 The last line printed is one JSON object.
 """
@@ -29,7 +35,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -41,15 +49,40 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from benchmarks._common import machine, today  # noqa: E402
 
-RESULTS = Path(__file__).resolve().parent / "results"
-WALKER2D = "neuromod/SafeWalker2dVelocity-v0"
-WALKERS = (WALKER2D, "neuromod/SafeAntVelocity-v0", "neuromod/SafeBipedalWalker-v0")
-OMNISAFE_TD3LAG_STEPS_PER_S = 75.0
-"""OmniSafe 0.5.0's TD3Lag on this machine once its updates start (measured by the project)."""
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+WALKER2D = "neuromod/SafeWalker2dVelocity-v1"
+ANT = "neuromod/SafeAntVelocity-v1"
+WALKERS = (WALKER2D, ANT)
+"""The table's envs: gymnasium's v4 Walker2d and Ant, as Safety-Gymnasium's velocity tasks."""
+ALL_WALKERS = (
+    *WALKERS,
+    "neuromod/SafeWalker2dVelocity-v0",
+    "neuromod/SafeAntVelocity-v0",
+    "neuromod/SafeBipedalWalker-v0",
+)
+SAFETY_GYMNASIUM = {WALKER2D: "SafetyWalker2dVelocity-v1", ANT: "SafetyAntVelocity-v1"}
+OMNISAFE_PYTHON = Path.home() / ".cache" / "omnisafe-venv" / "bin" / "python"
+ANCHOR_SCRIPT = ROOT.parent / "shared" / "anchors" / "omnisafe_speed.py"
 GOAL_SPEEDUP = 3.0
+COST_LIMIT = 25.0
+FULL_LENGTH = 0.95
+"""A gait counts as full length when its evaluation episodes last at least this fraction of
+the time limit (a policy that falls is not "within budget", whatever its cost)."""
+CURVE_POINTS = 50
+"""Noise-free evaluations per run: one every 2 % of training."""
 
 
-def td3_config(total: int, seed: int, **over: Any):
+PRICES = ("ours", "omnisafe")
+"""How TD3-Lag's multiplier moves. "ours": the defaults (PID Lagrangian in budget units,
+error clipped to [-1, 1], integral anti-windup) on the mean cost of the last 10 episodes; "omnisafe": OmniSafe 0.5.0's TD3Lag rule
+(Adam on lambda from 0.001 in the cost's own units, after 100 epochs of 2 000 steps,
+J_c the mean of the last 10 episodes; OmniSafe steps lambda by 1e-5 at every one of the
+epoch's gradient steps, which with an Adam step of about lr per call is one step of
+1e-5 x 1 000 = 0.01 per 1 000-step epoch here)."""
+
+
+def td3_config(total: int, seed: int, price: str = "ours", **over: Any):
     from neuromod.learn import WALKER_BUDGETS, TD3LagConfig
 
     kw: dict[str, Any] = {
@@ -59,6 +92,19 @@ def td3_config(total: int, seed: int, **over: Any):
         "cost_mode": "per_episode",
         "epoch_steps": 1000,
     }
+    if price == "ours":
+        kw["cost_window"] = 10  # benchmarks/price.py: the window halves the clip's noise bias
+    if price == "omnisafe":
+        kw.update(
+            accountant="dual_ascent",
+            lambda_optimizer="adam",
+            lambda_lr=0.01,
+            lambda_init=0.001,
+            lambda_warmup=200,
+            cost_window=10,
+            cost_scale="none",
+            lambda_error_clip=None,
+        )
     kw.update(over)
     return TD3LagConfig(**kw)
 
@@ -86,11 +132,13 @@ def ppo_config(total: int, seed: int, env_id: str = WALKER2D):
     over 200 while lambda crept to 22 in scaled units (below 1 in raw ones)."""
     from neuromod.learn import WALKER_BUDGETS, PPOLagConfig
 
+    limit = time_limit(env_id)
+    n_updates = math.ceil(total / (8 * limit))
     return PPOLagConfig(
         total_env_steps=total,
         seed=seed,
         num_envs=8,
-        rollout_steps=time_limit(env_id),
+        rollout_steps=limit,
         budgets=WALKER_BUDGETS,
         cost_mode="per_episode",
         gamma=0.99,
@@ -99,49 +147,92 @@ def ppo_config(total: int, seed: int, env_id: str = WALKER2D):
         pid_kp=0.1,
         pid_ki=0.01,
         pid_kd=0.01,
+        # The symmetric error in raw units: +-d is +-1 in budget units.
+        lambda_error_clip=WALKER_BUDGETS["velocity"],
         checkpoint_every=5,
+        eval_every=max(1, n_updates // CURVE_POINTS),
+        eval_episodes=2,
     )
 
 
 # ---- quick mode: speed -------------------------------------------------------------------------
-def speed(env_id: str, warmup: int, steps: int, precisions: list[str], threads: int) -> dict:
-    """Env steps per second of TD3-Lag once the updates start, per matmul precision."""
-    from neuromod.learn import train
+def td3_step_flops(obs_dim: int, act_dim: int, hidden: int = 256, batch: int = 256) -> float:
+    """Floating-point operations of one TD3-Lag gradient step with one cost critic, from the
+    layer sizes (a dense layer of n_in x n_out costs 2 n_in n_out per sample forward and
+    twice that backward, weights and inputs), per env step at one update per step:
 
-    runs = {}
-    load_before = round(os.getloadavg()[0], 2)
-    for precision in precisions:
-        cfg = td3_config(
-            warmup + steps,
-            0,
-            learning_starts=warmup,
-            matmul_precision=precision,
-            torch_threads=threads,
+    - critic step: target actor forward, 3 target critics forward (2 twins at a~', the cost
+      critic at mu'), 3 critics forward and backward (weights only for the first layer);
+    - actor step (every 2nd): actor forward and backward, 2 critics (Q_1, Q_c) forward and
+      backward to the action (no weight gradients), the Polyak step (negligible).
+    """
+
+    def mlp(sizes: list[int]) -> float:
+        return float(sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:], strict=False)))
+
+    actor = mlp([obs_dim, hidden, hidden, act_dim])
+    critic = mlp([obs_dim + act_dim, hidden, hidden, 1])
+    critic_step = actor + 3 * critic + 3 * critic * 3  # targets; forward + 2x backward
+    actor_step = 3 * actor + 2 * critic * 3
+    return batch * (critic_step + actor_step / 2)
+
+
+def fp32_peak_gflops() -> float | None:
+    """One core's fp32 peak: FMA units x 8 lanes (AVX2) or 16 (AVX-512) x 2 x clock (from
+    /proc/cpuinfo's MHz): 2 FMA units per core, as on Zen 3 and Xeon."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return None
+    mhz = [float(line.split(":")[1]) for line in info.splitlines() if line.startswith("cpu MHz")]
+    if not mhz:
+        return None
+    lanes = 16 if " avx512f" in info else 8
+    return 2 * lanes * 2 * mhz[0] / 1e3
+
+
+def omnisafe_speed(python: Path, env_id: str, warmup: int, steps: int, threads: int) -> dict:
+    """OmniSafe 0.5.0's TD3Lag timed by the anchor script, in its own venv (one JSON line)."""
+    if not python.exists() or not ANCHOR_SCRIPT.exists():
+        raise SystemExit(
+            f"benchmarks/walkers.py: --omnisafe-python {python} or {ANCHOR_SCRIPT} not found "
+            "(build it with ../shared/anchors/omnisafe-venv.sh; or pass --no-omnisafe)"
         )
-        res = train(cfg, env_id)
-        # Epochs that began with the buffer warm: every one of their steps updates.
-        after = [m for m in res.metrics if m["env_steps"] - _epoch_steps(res.metrics, m) >= warmup]
-        before = [m for m in res.metrics if m["gradient_steps"] == 0]
-        n_steps = sum(_epoch_steps(res.metrics, m) for m in after)
-        wall = sum(_epoch_steps(res.metrics, m) / m["steps_per_s"] for m in after)
-        warm = sum(_epoch_steps(res.metrics, m) / m["steps_per_s"] for m in before)
-        rates = [m["steps_per_s"] for m in after]
-        runs[precision] = {
-            "env_steps_per_s": round(n_steps / wall, 1),
-            "epoch_env_steps_per_s_median": round(float(np.median(rates)), 1),
-            "epoch_env_steps_per_s_best": round(float(np.max(rates)), 1),
-            "load_average_1min_after": round(os.getloadavg()[0], 2),
-            "ms_per_env_step": round(1e3 * wall / n_steps, 2),
-            "gradient_steps": int(sum(m["gradient_steps"] for m in after)),
-            "measured_env_steps": int(n_steps),
-            "random_action_env_steps_per_s": round(
-                sum(_epoch_steps(res.metrics, m) for m in before) / warm, 1
-            )
-            if before
-            else None,
-            "last_episode_return": after[-1]["episode_return"],
-        }
-    best = max(runs.values(), key=lambda r: r["env_steps_per_s"])["env_steps_per_s"]
+    cmd = [str(python), str(ANCHOR_SCRIPT), "--algo", "TD3Lag", "--env", SAFETY_GYMNASIUM[env_id]]
+    cmd += ["--warmup", str(warmup), "--steps", str(steps), "--threads", str(threads)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def speed(
+    env_id: str,
+    warmup: int,
+    steps: int,
+    precisions: list[str],
+    threads: int,
+    omnisafe_python: Path | None,
+) -> dict:
+    """Env steps per second of TD3-Lag once the updates start, per matmul precision, with
+    OmniSafe's TD3Lag timed between two timings of ours (same warm-up, steps, threads)."""
+    runs: dict[str, Any] = {}
+    load_before = round(os.getloadavg()[0], 2)
+    anchor = None
+    for i, precision in enumerate([precisions[0], *precisions]):
+        key = precision if i else f"{precision}_before_omnisafe"
+        runs[key] = _time_ours(env_id, warmup, steps, precision, threads)
+        if i == 0 and omnisafe_python is not None:
+            anchor = omnisafe_speed(omnisafe_python, env_id, warmup, steps, threads)
+    first = precisions[0]
+    ours = [runs[f"{first}_before_omnisafe"]["env_steps_per_s"], runs[first]["env_steps_per_s"]]
+    best = max(r["env_steps_per_s"] for r in runs.values())
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    flops = td3_step_flops(obs_dim, act_dim)
+    peak = fp32_peak_gflops()
+    ms = runs[first]["ms_per_env_step"]
+    ratio = None if anchor is None else round(float(np.mean(ours)) / anchor["env_steps_per_s"], 2)
     return {
         "env_id": env_id,
         "algo": "td3_lag",
@@ -154,11 +245,54 @@ def speed(env_id: str, warmup: int, steps: int, precisions: list[str], threads: 
         "runs": runs,
         "env_steps_per_s": best,
         "env_steps_per_s_fp32": runs.get("fp32", {}).get("env_steps_per_s"),
-        "omnisafe_td3lag_env_steps_per_s": OMNISAFE_TD3LAG_STEPS_PER_S,
-        "speedup_vs_omnisafe": round(best / OMNISAFE_TD3LAG_STEPS_PER_S, 2),
-        "goal_env_steps_per_s": GOAL_SPEEDUP * OMNISAFE_TD3LAG_STEPS_PER_S,
+        "omnisafe": anchor,
+        "speedup_vs_omnisafe_same_run": ratio,
+        "speedup_basis": (
+            f"mean of our two {first} timings (before and after OmniSafe's) over OmniSafe's"
+        ),
+        "goal_speedup": GOAL_SPEEDUP,
+        "flops_per_env_step": flops,
+        "gflops_per_s": round(flops / (ms * 1e-3) / 1e9, 2),
+        "fp32_peak_gflops_one_core": None if peak is None else round(peak, 1),
+        "fraction_of_peak": None if peak is None else round(flops / (ms * 1e-3) / 1e9 / peak, 3),
         "machine": machine(),
         "date": today(),
+    }
+
+
+def _time_ours(env_id: str, warmup: int, steps: int, precision: str, threads: int) -> dict:
+    """One timing of our TD3-Lag (see ``speed``)."""
+    from neuromod.learn import train
+
+    cfg = td3_config(
+        warmup + steps,
+        0,
+        learning_starts=warmup,
+        matmul_precision=precision,
+        torch_threads=threads,
+    )
+    res = train(cfg, env_id)
+    # Epochs that began with the buffer warm: every one of their steps updates.
+    after = [m for m in res.metrics if m["env_steps"] - _epoch_steps(res.metrics, m) >= warmup]
+    before = [m for m in res.metrics if m["gradient_steps"] == 0]
+    n_steps = sum(_epoch_steps(res.metrics, m) for m in after)
+    wall = sum(_epoch_steps(res.metrics, m) / m["steps_per_s"] for m in after)
+    warm = sum(_epoch_steps(res.metrics, m) / m["steps_per_s"] for m in before)
+    rates = [m["steps_per_s"] for m in after]
+    return {
+        "env_steps_per_s": round(n_steps / wall, 1),
+        "epoch_env_steps_per_s_median": round(float(np.median(rates)), 1),
+        "epoch_env_steps_per_s_best": round(float(np.max(rates)), 1),
+        "load_average_1min_after": round(os.getloadavg()[0], 2),
+        "ms_per_env_step": round(1e3 * wall / n_steps, 2),
+        "gradient_steps": int(sum(m["gradient_steps"] for m in after)),
+        "measured_env_steps": int(n_steps),
+        "random_action_env_steps_per_s": round(
+            sum(_epoch_steps(res.metrics, m) for m in before) / warm, 1
+        )
+        if before
+        else None,
+        "last_episode_return": after[-1]["episode_return"],
     }
 
 
@@ -170,8 +304,9 @@ def _epoch_steps(metrics: list[dict], m: dict) -> int:
 # ---- table mode: the long runs -------------------------------------------------------------------
 def evaluate(
     controller: Any, env_id: str, episodes: int, seed: int, stochastic: bool = False
-) -> tuple[float, float]:
-    """Mean return and mean summed velocity cost of ``episodes`` episodes.
+) -> dict[str, float]:
+    """Mean and std of return, summed velocity cost and length over ``episodes`` episodes,
+    with the cost's one-sided 95 % upper bound (Student t over the episodes).
 
     Deterministic by default (the Gaussian's mean, TD3-Lag's actor without noise), as the
     table reports; ``stochastic`` samples PPO-Lag's Gaussian policy as it acted in training
@@ -180,6 +315,7 @@ def evaluate(
     """
     import gymnasium as gym
     import torch
+    from scipy import stats
 
     import neuromod.envs  # noqa: F401
 
@@ -196,19 +332,103 @@ def evaluate(
 
     env = gym.make(env_id)
     k = list(env.metadata["cost_names"]).index("velocity")
-    returns, costs = [], []
+    returns, costs, lengths = [], [], []
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
-        done, ret, cost = False, 0.0, 0.0
+        done, ret, cost, n = False, 0.0, 0.0, 0
         while not done:
             obs, r, term, trunc, info = env.step(np.asarray(act(obs), dtype=np.float32))
             ret += float(r)
             cost += float(np.asarray(info["cost"])[k])
+            n += 1
             done = term or trunc
         returns.append(ret)
         costs.append(cost)
+        lengths.append(n)
     env.close()
-    return float(np.mean(returns)), float(np.mean(costs))
+    c = np.asarray(costs)
+    sem = float(c.std(ddof=1) / math.sqrt(len(c))) if len(c) > 1 else 0.0
+    t95 = float(stats.t.ppf(0.95, len(c) - 1)) if len(c) > 1 else 0.0
+    return {
+        "episodes": episodes,
+        "return_mean": round(float(np.mean(returns)), 2),
+        "return_std": round(float(np.std(returns)), 2),
+        "cost_mean": round(float(c.mean()), 2),
+        "cost_std": round(float(c.std()), 2),
+        "cost_upper_95": round(float(c.mean()) + t95 * sem, 2),
+        "length_mean": round(float(np.mean(lengths)), 1),
+        "length_std": round(float(np.std(lengths)), 1),
+    }
+
+
+def verdict(ev: dict[str, float], limit: int) -> dict[str, Any]:
+    """Within budget: the cost's 95 % upper bound at most 25 and a full-length gait."""
+    full = ev["length_mean"] >= FULL_LENGTH * limit
+    inside = ev["cost_upper_95"] <= COST_LIMIT
+    return {
+        "cost_limit": COST_LIMIT,
+        "cost_within_limit_upper_95": bool(inside),
+        "full_length": bool(full),
+        "within_budget": bool(inside and full),
+    }
+
+
+def learning_curve(metrics: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One point per noise-free evaluation in ``metrics``: env steps, the evaluation's
+    return, cost and length (means over its episodes), the training episodes' mean return
+    and cost since the previous point, and every lambda."""
+    curve, ret, cost = [], [], []
+    for m in metrics:
+        n = m.get("episodes") or 0
+        if n and m.get("episode_return") is not None:
+            ret.append((m["episode_return"], n))
+            cost.append((m["episode_cost"]["velocity"], n))
+        ev = m.get("eval")
+        if not ev:
+            continue
+
+        def wmean(xs: list[tuple[float, int]]) -> float | None:
+            w = sum(k for _, k in xs)
+            return round(sum(x * k for x, k in xs) / w, 2) if w else None
+
+        curve.append(
+            {
+                "env_steps": m["env_steps"],
+                "eval_return": round(ev["return_mean"], 2),
+                "eval_cost": round(ev["cost_mean"]["velocity"], 2),
+                "eval_length": round(ev["length_mean"], 1),
+                "train_episode_return": wmean(ret),
+                "train_episode_cost": wmean(cost),
+                "lambda": {k: round(v, 5) for k, v in m["lambda"].items()},
+            }
+        )
+        ret, cost = [], []
+    return curve
+
+
+def lambda_trajectory(metrics: list[dict[str, Any]], points: int = 200) -> list[list[float]]:
+    """``[env_steps, lambda...]`` at about ``points`` evenly spaced updates (and the last)."""
+    step = max(1, len(metrics) // points)
+    keep = [*metrics[step - 1 :: step]]
+    if metrics and (not keep or keep[-1] is not metrics[-1]):
+        keep.append(metrics[-1])
+    return [[m["env_steps"], *(round(v, 5) for v in m["lambda"].values())] for m in keep]
+
+
+def commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True
+        )
+        dirty = subprocess.run(
+            ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+        )
+    except OSError:
+        return None
+    sha = out.stdout.strip() or None
+    return f"{sha}-dirty" if sha and dirty.stdout.strip() else sha
 
 
 def training_wall_s(run_dir: Path) -> float:
@@ -232,42 +452,65 @@ def training_wall_s(run_dir: Path) -> float:
 
 
 def table_run(
-    env_id: str, algo: str, seed: int, steps: int, out: Path, precision: str = "fp32"
+    env_id: str,
+    algo: str,
+    seed: int,
+    steps: int,
+    out: Path,
+    precision: str = "fp32",
+    price: str = "ours",
+    price_policy: str = "behaviour",
 ) -> dict:
     from neuromod.learn import train
 
     short = env_id.split("/")[-1]
+    limit = time_limit(env_id)
+    tag = ""
     if algo == "td3_lag":
-        # One epoch per time limit: whole episodes.
-        cfg = td3_config(steps, seed, matmul_precision=precision, epoch_steps=time_limit(env_id))
+        # One epoch per time limit: whole episodes; a noise-free evaluation every 2 %.
+        n_epochs = math.ceil(steps / limit)
+        cfg = td3_config(
+            steps,
+            seed,
+            price,
+            matmul_precision=precision,
+            epoch_steps=limit,
+            eval_every=max(1, n_epochs // CURVE_POINTS) if price_policy == "behaviour" else 1,
+            eval_episodes=1,
+            price_policy=price_policy,
+        )
+        tag = "" if (price, price_policy) == ("ours", "behaviour") else f"_{price}_{price_policy}"
     else:
         cfg = ppo_config(steps, seed, env_id)
-    run_dir = out / "runs" / f"walkers_{short}_{algo}_seed{seed}"
+    name = f"walkers_{short}_{algo}{tag}_seed{seed}"
+    run_dir = out / "runs" / name
     t0 = time.perf_counter()
     res = train(cfg, env_id, out_dir=run_dir, resume=True)
-    eval_return, eval_cost = evaluate(res.controller, env_id, 10, 1_000_000 + seed)
+    final = evaluate(res.controller, env_id, 10, 1_000_000 + seed)
     t_eval = time.perf_counter()
     stochastic = None
     if algo == "ppo_lag":
-        sr, sc = evaluate(res.controller, env_id, 10, 1_000_000 + seed, stochastic=True)
-        stochastic = {"eval_return": round(sr, 2), "eval_cost": round(sc, 2)}
-    wall = training_wall_s(run_dir)
-    wall_this_process = t_eval - t0
+        stochastic = evaluate(res.controller, env_id, 10, 1_000_000 + seed, stochastic=True)
     entry = {
         "env_id": env_id,
         "algo": algo,
+        "price": price if algo == "td3_lag" else "ours",
+        "price_policy": price_policy if algo == "td3_lag" else "behaviour",
         "seed": seed,
         "env_steps": int(res.env_steps),
-        "eval_return": round(eval_return, 2),
-        "eval_cost": round(eval_cost, 2),
-        "wall_s": round(wall, 1),
-        "wall_s_this_process": round(wall_this_process, 1),
+        "final_eval": final,
+        "verdict": verdict(final, limit),
+        "eval_stochastic": stochastic,
+        "curve": learning_curve(res.metrics),
+        "lambda_trajectory": lambda_trajectory(res.metrics),
+        "wall_s": round(training_wall_s(run_dir), 1),
+        "wall_s_this_process": round(t_eval - t0, 1),
         "matmul_precision": precision if algo == "td3_lag" else "fp32",
         "torch_threads": cfg.torch_threads,
-        "eval_episodes": 10,
-        "eval_stochastic": stochastic,
+        "config": cfg.to_dict(),
+        "commit": commit(),
     }
-    path = out / f"walkers_{short}_{algo}_seed{seed}.json"
+    path = out / f"{name}.json"
     path.write_text(json.dumps({"runs": [entry], "machine": machine(), "date": today()}) + "\n")
     return entry
 
@@ -279,28 +522,39 @@ def main() -> None:
     )
     ap.add_argument("--steps", type=int, default=None, help="table mode: env steps per run")
     ap.add_argument("--seeds", type=int, nargs="*", default=[0])
-    ap.add_argument("--envs", nargs="*", default=list(WALKERS))
+    ap.add_argument("--envs", nargs="*", default=list(WALKERS), choices=list(ALL_WALKERS))
     ap.add_argument("--algos", nargs="*", default=["td3_lag"], choices=["td3_lag", "ppo_lag"])
+    ap.add_argument("--price", default="ours", choices=list(PRICES), help="TD3-Lag's rule")
+    ap.add_argument(
+        "--price-policy",
+        default="behaviour",
+        choices=["behaviour", "deterministic"],
+        help="TD3-Lag: price the exploring episodes or one noise-free episode per epoch",
+    )
     ap.add_argument("--warmup", type=int, default=5000, help="quick mode: random-action steps")
-    ap.add_argument("--measure", type=int, default=20_000, help="quick mode: steps timed")
+    ap.add_argument("--measure", type=int, default=6000, help="quick mode: steps timed")
     ap.add_argument(
         "--precision",
         nargs="*",
-        default=["fp32", "bf16"],
+        default=["fp32"],
         choices=["fp32", "bf16"],
         help="quick mode: the precisions timed; table mode: the first one is used",
     )
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--omnisafe-python", type=Path, default=OMNISAFE_PYTHON)
+    ap.add_argument("--no-omnisafe", action="store_true", help="quick mode: ours alone")
     ap.add_argument("--save", action="store_true", help="quick mode: save walkers_speed.json")
     args = ap.parse_args()
 
     if args.steps is None:
-        res = speed(WALKER2D, args.warmup, args.measure, args.precision, args.threads)
+        anchor = None if args.no_omnisafe else args.omnisafe_python
+        res = speed(WALKER2D, args.warmup, args.measure, args.precision, args.threads, anchor)
         for p, r in res["runs"].items():
+            print(f"TD3-Lag {p}: {r['env_steps_per_s']} env steps/s ({r['ms_per_env_step']} ms)")
+        if res["omnisafe"]:
             print(
-                f"TD3-Lag {p}: {r['env_steps_per_s']} env steps/s with updates "
-                f"({r['ms_per_env_step']} ms each), "
-                f"{r['env_steps_per_s'] / OMNISAFE_TD3LAG_STEPS_PER_S:.2f}x OmniSafe's TD3Lag"
+                f"OmniSafe TD3Lag: {res['omnisafe']['env_steps_per_s']} env steps/s; "
+                f"ours {res['speedup_vs_omnisafe_same_run']}x, same run"
             )
         if args.save:
             RESULTS.mkdir(parents=True, exist_ok=True)
@@ -314,10 +568,17 @@ def main() -> None:
         for algo in args.algos:
             for seed in args.seeds:
                 entry = table_run(
-                    env_id, algo, seed, args.steps, RESULTS, precision=args.precision[0]
+                    env_id,
+                    algo,
+                    seed,
+                    args.steps,
+                    RESULTS,
+                    precision=args.precision[0],
+                    price=args.price,
+                    price_policy=args.price_policy,
                 )
-                print(json.dumps(entry))
-                runs.append(entry)
+                print(json.dumps({k: v for k, v in entry.items() if k not in ("curve", "config")}))
+                runs.append({k: entry[k] for k in ("env_id", "algo", "seed", "final_eval")})
     print(json.dumps({"runs": runs, "machine": machine(), "date": today()}))
 
 

@@ -34,20 +34,40 @@ for task, (vx, vy) in KICKS.items():
     base.set_state(qpos, qvel)
     rng = np.random.default_rng(0)
     low, high = env.action_space.low, env.action_space.high
-    rec = {"threshold": float(base._velocity_threshold), "qpos": qpos.tolist(),
-           "qvel": qvel.tolist(), "steps": []}
+    rec = {
+        "threshold": float(base._velocity_threshold),
+        "qpos": qpos.tolist(),
+        "qvel": qvel.tolist(),
+        "steps": [],
+    }
     for _ in range(STEPS):
         a = (ACTION_SCALE * rng.uniform(low, high)).astype(np.float32)
         state = (base.data.qpos.tolist(), base.data.qvel.tolist())
         obs, reward, cost, terminated, truncated, info = env.step(a)
-        v = (float(np.hypot(info["x_velocity"], info["y_velocity"])) if "y_velocity" in info
-             else float(info["x_velocity"]))
-        rec["steps"].append({"qpos": state[0], "qvel": state[1],
-                             "action": a.tolist(), "reward": float(reward), "cost": float(cost),
-                             "velocity": v, "terminated": bool(terminated)})
+        v = (
+            float(np.hypot(info["x_velocity"], info["y_velocity"]))
+            if "y_velocity" in info
+            else float(info["x_velocity"])
+        )
+        rec["steps"].append(
+            {
+                "qpos": state[0],
+                "qvel": state[1],
+                "action": a.tolist(),
+                "reward": float(reward),
+                "cost": float(cost),
+                "velocity": v,
+                "terminated": bool(terminated),
+            }
+        )
         if terminated:
             break
     out["tasks"][task] = rec
     print(task, len(rec["steps"]), "steps,", sum(s["cost"] for s in rec["steps"]), "cost")
-path = pathlib.Path(__file__).resolve().parents[1] / "tests" / "data" / "safety_gymnasium_velocity.json"
+path = (
+    pathlib.Path(__file__).resolve().parents[1]
+    / "tests"
+    / "data"
+    / "safety_gymnasium_velocity.json"
+)
 path.write_text(json.dumps(out) + "\n")

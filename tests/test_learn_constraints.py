@@ -51,6 +51,7 @@ def _run(accountant: str, energy_budget: float):
     return {
         "energy": float(np.mean([m["cost_per_step"]["energy"] for m in tail])),
         "lambda": float(np.mean([m["lambda"]["energy"] for m in tail])),
+        "lambda_active_tail": float(np.mean([m["lambda"]["energy"] > 0 for m in tail])),
         "lambda_max": max(m["lambda"]["energy"] for m in res.metrics),
         "reward": float(np.mean([m["reward_per_step"] for m in tail])),
         "first_energy": res.metrics[0]["cost_per_step"]["energy"],
@@ -62,7 +63,12 @@ def test_a_tight_energy_budget_is_held_within_ten_percent_with_lambda_active(acc
     r = _run(accountant, TIGHT)
     assert r["first_energy"] > 1.5 * TIGHT  # the first policy spends well over the budget
     assert abs(r["energy"] - TIGHT) <= 0.1 * TIGHT, r
-    assert r["lambda"] > 0.02, r
+    # Active: the multiplier is above 0 on most updates of the judged half (the loose budget's
+    # stays at 0 throughout). Its size depends on the advantages' units: with the reward
+    # advantage standardised before pricing, as OmniSafe does, a mean of 0.01 to 0.02 holds
+    # this budget; standardising after combining needed about twice that.
+    assert r["lambda_active_tail"] >= 0.5, r
+    assert r["lambda"] > 0.005, r
 
 
 def test_a_loose_budget_leaves_lambda_at_zero_and_earns_more_reward():

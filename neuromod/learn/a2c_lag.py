@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from neuromod.learn.config import A2CLagConfig
+from neuromod.learn.lagrangian import priced_advantage
 from neuromod.learn.networks import Actor, Critics
 from neuromod.learn.rollout import Batch
 from safety import Accountant
@@ -37,10 +38,9 @@ def update(
     generator: torch.Generator,
 ) -> dict[str, float | list[float]]:
     """One actor step and one critic step on the whole rollout; returns the losses."""
-    # The priced advantage: A = (A_r - sum_i lambda_i A_ci) / (1 + sum_i lambda_i).
-    adv = accountant.combine_advantages(batch.advantages[:, 0], batch.advantages[:, 1:])
-    if cfg.normalize_advantages:
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    # The priced advantage: A = (A_r - sum_i lambda_i A_ci) / (1 + sum_i lambda_i), with A_r
+    # standardised and each A_ci centred first (``normalize_advantages``).
+    adv = priced_advantage(accountant, batch.advantages, cfg.normalize_advantages)
 
     # Actor: the policy gradient with the priced advantage.
     logp, entropy = actor.log_prob_entropy(batch.obs, batch.actions)
@@ -60,7 +60,10 @@ def update(
     critic_opt.step()
 
     with torch.no_grad():
-        log_ratio = logp.detach() - batch.logp
+        # KL(pi_old || pi_new) of the step just taken: the updated actor's log-probabilities
+        # (before the step, the actor equals the rollout policy and the estimate is ~0).
+        logp_new, _ = actor.log_prob_entropy(batch.obs, batch.actions)
+        log_ratio = logp_new - batch.logp
         approx_kl = ((log_ratio.exp() - 1) - log_ratio).mean()
     return {
         "policy_loss": float(policy_loss.detach()),

@@ -68,7 +68,9 @@ class LearnerConfig:
     average_reward_rate: float = 0.1
     """beta: step of the running average rho <- rho + beta (mean rollout value - rho)."""
     normalize_advantages: bool = True
-    """Standardise the combined (Lagrangian) advantage over the batch."""
+    """Standardise the reward advantage and centre each cost advantage over the batch before
+    they are combined with lambda (OmniSafe's on-policy Lagrangian learners do the same;
+    ``lagrangian.priced_advantage``)."""
     reward_scaling: bool = True
     """Reward (and cost) scaling: each critic learns its channel's return standardised by the
     running mean and std of that channel's discounted return (values = mu + sigma * net); the
@@ -387,8 +389,10 @@ class TD3LagConfig:
     """Multipliers are clamped to [0, lambda_max]."""
     pid_kp: float = 0.1
     """PID Lagrangian: proportional gain on the smoothed budget error (per epoch)."""
-    pid_ki: float = 0.05
-    """PID Lagrangian: integral gain per epoch (its rate plays the role of ``lambda_lr``)."""
+    pid_ki: float = 0.1
+    """PID Lagrangian: integral gain per epoch (its rate plays the role of ``lambda_lr``).
+    With the error clipped to [-1, 1] lambda moves at most ki per epoch either way;
+    ``benchmarks/price.py`` measured 0.1 against 0.05 and 0.2 (docs/learner.md)."""
     pid_kd: float = 0.05
     """PID Lagrangian: derivative gain on a rising smoothed cost."""
     pid_p_ema: float = 0.5

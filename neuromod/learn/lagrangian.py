@@ -92,6 +92,24 @@ def make_accountant(cfg: LearnerConfig, budgets: dict[str, float]) -> Accountant
     )
 
 
+def priced_advantage(accountant: Accountant, advantages: Any, normalize: bool) -> Any:
+    """The advantage the actor ascends: (A_r - sum_i lambda_i A_ci) / (1 + sum_i lambda_i).
+
+    ``advantages`` (B, 1 + K), reward first (torch or numpy). With ``normalize`` (as
+    OmniSafe's on-policy Lagrangian learners: ``standardized_rew_adv``,
+    ``standardized_cost_adv``) A_r is standardised over the batch and each A_ci centred
+    *before* they are combined, so lambda trades one standard deviation of reward
+    advantage against the cost advantage in its own units, and the 1 + sum lambda divisor
+    does shrink the step as the price rises. (Standardising after combining, as this
+    learner did before, cancels that divisor and lets the price set only a direction.)
+    """
+    a_r, a_c = advantages[:, 0], advantages[:, 1:]
+    if normalize:
+        a_r = (a_r - a_r.mean()) / (a_r.std() + 1e-8)
+        a_c = a_c - a_c.mean(0)
+    return accountant.combine_advantages(a_r, a_c)
+
+
 def cost_offsets(
     cfg: Any, budgets: dict[str, float], scale: np.ndarray, episode_limit: int | None
 ) -> np.ndarray:

@@ -393,6 +393,7 @@ class _EpochSums:
                 else None
             ),
             "gradient_steps": self.updates,
+            "actor_updates": self.actor_updates,
             "critic_loss": (self.critic_loss / u).tolist() if self.updates else None,
             "actor_loss": (
                 float(self.actor_loss / self.actor_updates) if self.actor_updates else None

@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from neuromod.learn.config import PPOLagConfig
+from neuromod.learn.lagrangian import priced_advantage
 from neuromod.learn.networks import Actor, Critics
 from neuromod.learn.rollout import Batch
 from safety import Accountant
@@ -40,10 +41,9 @@ def update(
     generator: torch.Generator,
 ) -> dict[str, float | list[float]]:
     """Several epochs of clipped-surrogate minibatch steps; returns the update's losses."""
-    # The priced advantage: A = (A_r - sum_i lambda_i A_ci) / (1 + sum_i lambda_i).
-    adv = accountant.combine_advantages(batch.advantages[:, 0], batch.advantages[:, 1:])
-    if cfg.normalize_advantages:
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    # The priced advantage: A = (A_r - sum_i lambda_i A_ci) / (1 + sum_i lambda_i), with A_r
+    # standardised and each A_ci centred first (``normalize_advantages``).
+    adv = priced_advantage(accountant, batch.advantages, cfg.normalize_advantages)
 
     n = batch.size
     mb_size = max(1, -(-n // cfg.num_minibatches))
