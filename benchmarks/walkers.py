@@ -460,7 +460,10 @@ def table_run(
     precision: str = "fp32",
     price: str = "ours",
     price_policy: str = "behaviour",
+    code_commit: str | None = None,
 ) -> dict:
+    """One table run; ``code_commit``: the commit the process started from (its code is what
+    ran, whatever the tree holds by the time the run ends)."""
     from neuromod.learn import train
 
     short = env_id.split("/")[-1]
@@ -508,7 +511,7 @@ def table_run(
         "matmul_precision": precision if algo == "td3_lag" else "fp32",
         "torch_threads": cfg.torch_threads,
         "config": cfg.to_dict(),
-        "commit": commit(),
+        "commit": code_commit,
     }
     path = out / f"{name}.json"
     path.write_text(json.dumps({"runs": [entry], "machine": machine(), "date": today()}) + "\n")
@@ -563,6 +566,7 @@ def main() -> None:
         return
 
     RESULTS.mkdir(parents=True, exist_ok=True)
+    started_at = commit()
     runs = []
     for env_id in args.envs:
         for algo in args.algos:
@@ -576,6 +580,7 @@ def main() -> None:
                     precision=args.precision[0],
                     price=args.price,
                     price_policy=args.price_policy,
+                    code_commit=started_at,
                 )
                 print(json.dumps({k: v for k, v in entry.items() if k not in ("curve", "config")}))
                 runs.append({k: entry[k] for k in ("env_id", "algo", "seed", "final_eval")})
