@@ -295,6 +295,14 @@ def main() -> None:
         "sb3_steps_per_s": round(sb3["steps_per_s"], 1),
         "speedup": round(ours["steps_per_s"] / sb3["steps_per_s"], 3),
         "env_alone_steps_per_s": round(alone, 1),
+        # The learner's own time per env step: the run's wall time per step minus the env's
+        # alone (same run, same env); the env is most of SB3's time, so this is the measure.
+        "ours_learner_us_per_env_step": round(1e6 / ours["steps_per_s"] - 1e6 / alone, 2),
+        "sb3_learner_us_per_env_step": round(1e6 / sb3["steps_per_s"] - 1e6 / alone, 2),
+        "learner_overhead_ratio_vs_sb3": round(
+            (1 / ours["steps_per_s"] - 1 / alone) / (1 / sb3["steps_per_s"] - 1 / alone), 3
+        ),
+        "learner_overhead_goal": 1.5,
         "ours_fraction_of_env_alone": round(ours["steps_per_s"] / alone, 3),
         "sb3_fraction_of_env_alone": round(sb3["steps_per_s"] / alone, 3),
         "sb3_dummyvecenv_steps_per_s": None if dummy is None else round(dummy["steps_per_s"], 1),

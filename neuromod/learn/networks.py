@@ -14,7 +14,18 @@ import numpy as np
 import torch
 from torch import nn
 
-_ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
+from neuromod.learn.ensemble import EnsembleMLP, FastTanh
+
+
+class Tanh(nn.Module):
+    """tanh through :class:`~neuromod.learn.ensemble.FastTanh` (2 sigmoid(2x) - 1; several
+    times faster than ``torch.tanh`` on CPUs without a vectorised tanh, within 2e-7 of it)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return FastTanh.apply(x)
+
+
+_ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": Tanh, "relu": nn.ReLU}
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 
@@ -134,9 +145,10 @@ class Critics(nn.Module):
     """K independent MLP critics (one for the reward, one per cost channel) in one module.
 
     Critic k has its own weights ``W_l[k]``; all K are evaluated in one batched matrix product
-    per layer (``torch.baddbmm``), which is K times fewer kernel calls than K ``nn.Linear``
-    stacks. Output ``(batch, K)``: critic k's value (in its standardised units, see
-    ``LearnerConfig.reward_scaling``).
+    per layer by :class:`~neuromod.learn.ensemble.EnsembleMLP` (K times fewer kernel calls
+    than K ``nn.Linear`` stacks, and a written-out backward that skips the input gradient),
+    as TD3-Lag's critics are. Output ``(batch, K)``: critic k's value (in its standardised
+    units, see ``LearnerConfig.reward_scaling``).
     """
 
     def __init__(
@@ -160,16 +172,15 @@ class Critics(nn.Module):
                 w[k] = q.T
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(torch.zeros(n_critics, 1, b)))
-        self.act = _ACTIVATIONS[activation]()
+        if activation not in _ACTIVATIONS:
+            raise ValueError(
+                f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}"
+            )
+        self.activation = activation
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        h = obs.unsqueeze(0).expand(self.n_critics, *obs.shape)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.baddbmm(b, h, w)
-            if i < last:
-                h = self.act(h)
-        return h.squeeze(-1).T
+        params = [p for wb in zip(self.weights, self.biases, strict=True) for p in wb]
+        return EnsembleMLP.apply(obs, self.activation, *params).T
 
     def clip_grad_norm_(self, max_norm: float) -> torch.Tensor:
         """Clip each critic's gradient norm separately (so one channel's large gradient does

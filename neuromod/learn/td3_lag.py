@@ -109,7 +109,6 @@ class QCritics(Critics):
         activation: str = "relu",
     ) -> None:
         super().__init__(obs_dim + act_dim, n_critics, hidden_sizes, activation)
-        self.activation = activation
 
     def forward(  # type: ignore[override]
         self, obs: torch.Tensor, act: torch.Tensor, which: torch.Tensor | None = None
