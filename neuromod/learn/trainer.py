@@ -648,8 +648,10 @@ def noise_free_episodes(
     limit: int | None,
 ) -> list[dict[str, Any]]:
     """One episode per seed of the deterministic policy ``act`` (raw observations in, box
-    actions out) on ``collector``'s one-env vector env: ``return``, ``length`` and ``cost``
-    (every channel, summed) of each. An env without a time limit is cut at 100 000 steps."""
+    actions out) on ``collector``'s vector env (one env, or the envs a factory's vector env
+    holds: each env's episode that ends on the first step any does, all of them counted):
+    ``return``, ``length`` and ``cost`` (every channel, summed) of each. An env without a
+    time limit is cut at 100 000 steps."""
     cap = limit or 100_000
     episodes: list[dict[str, Any]] = []
     for seed in seeds:
@@ -664,7 +666,7 @@ def noise_free_episodes(
             collector.obs = np.asarray(next_obs, dtype=np.float32).reshape(collector.n, -1)
             if done:
                 break
-        episodes.append(done[0])
+        episodes.extend(done)  # a vector env's envs that ended on that step, all of them
     return episodes
 
 
