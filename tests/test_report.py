@@ -154,14 +154,17 @@ def make_run(run_dir: Path, n_patients: int = 3, steps: int = 250, seed: int = 7
                     {
                         "update": u,
                         "env_steps": 2048 * (u + 1),
-                        "lambdas": {
+                        "lambda": {
                             k: round(float(w * settle * (1 + 0.1 * np.sin(u + w))), 6)
                             for k, w in zip(BUDGETS, (0.9, 0.3, 0.55), strict=True)
                         },
-                        "costs": {
+                        "constraint_cost": {
                             k: round(float(b * (1.8 - 0.9 * settle)), 6) for k, b in BUDGETS.items()
                         },
-                        "return": round(float(-3 + 2 * settle), 6),
+                        "cost_per_step": {
+                            k: round(float(b * (1.8 - 0.9 * settle)), 6) for k, b in BUDGETS.items()
+                        },
+                        "episode_return": round(float(-3 + 2 * settle), 6),
                     }
                 )
                 + "\n"
@@ -302,7 +305,7 @@ def test_a_killed_run_without_summary_still_reports_its_logged_steps(tmp_path, r
     data = (run / "episodes.mcap").read_bytes()
     (tmp_path / "episodes.mcap").write_bytes(data[: len(data) // 2])
     (tmp_path / "training").mkdir()
-    (tmp_path / "training" / "metrics.jsonl").write_text('{"update": 0, "return": -1}\n{"upd')
+    (tmp_path / "training" / "metrics.jsonl").write_text('{"update": 0, "episode_return": -1}\n{"upd')
     html = build_report(tmp_path)[0].read_text()
     assert "No summary.json" in html and "was not closed" in html and "last line is cut" in html
     ev = load_run(tmp_path)

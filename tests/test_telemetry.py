@@ -27,6 +27,15 @@ from neuromod.telemetry import (
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = Path(sys.executable).with_name("rerun")
 COSTS = {"energy": 0.25, "side_effect": 0.0, "over_suppression": 1.0}
+TRAINING_LINE = {  # a metrics.jsonl line, with the learner's field names (TRAINING_FIELDS)
+    "update": 7,
+    "env_steps": 2048,
+    "lambda": {"energy": 0.3},
+    "constraint_cost": {"energy": 0.4},
+    "cost_per_step": {"energy": 0.4, "side_effect": 0.0},
+    "episode_return": -1.5,
+    "eval": None,
+}
 
 
 def _log(rec: RunRecorder, controller: str, patient: int, episode: int, i: int) -> None:
@@ -54,7 +63,7 @@ def test_logged_steps_episodes_and_updates_read_back_unchanged(tmp_path):
             for i in range(30):
                 _log(rec, c, patient=3, episode=1, i=i)
             rec.log_episode(c, 3, 1, {"teed_pct_of_cdbs": np.float64(55.0), "n": np.int64(30)})
-        rec.log_training(7, {"env_steps": 2048, "lambdas": {"energy": 0.3}, "return": -1.5})
+        rec.log_training(7, TRAINING_LINE)
     path = tmp_path / "episodes.mcap"
     assert is_complete(path) and not (tmp_path / "episodes.rrd").exists()
 
@@ -74,7 +83,7 @@ def test_logged_steps_episodes_and_updates_read_back_unchanged(tmp_path):
     episode = next(m for t, m in read_mcap(path) if t == EPISODE_TOPIC)
     assert episode["summary"] == {"teed_pct_of_cdbs": 55.0, "n": 30}
     training = next(m for t, m in read_mcap(path, topics=[TRAINING_TOPIC]))
-    assert training == {"update": 7, "env_steps": 2048, "lambdas": {"energy": 0.3}, "return": -1.5}
+    assert training == {**TRAINING_LINE, "update": 7}
 
 
 def test_each_mcap_channel_is_json_with_a_json_schema(tmp_path):
@@ -171,7 +180,7 @@ def test_finished_rrd_passes_rerun_verify_and_has_entities_per_controller(tmp_pa
                 for i in range(40):
                     _log(rec, c, patient=1, episode=ep, i=i)
                 rec.log_episode(c, 1, ep, {"teed_pct_of_cdbs": 50.0})
-        rec.log_training(1, {"lambdas": {"energy": 0.2}, "costs": {"energy": 0.4}, "return": -2.0})
+        rec.log_training(1, TRAINING_LINE)
     rrd = tmp_path / "episodes.rrd"
     out = subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr

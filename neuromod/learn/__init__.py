@@ -25,11 +25,12 @@ from neuromod.learn.config import (
     TD3LagConfig,
 )
 from neuromod.learn.gae import gae
-from neuromod.learn.trainer import TrainResult, train
+from neuromod.learn.trainer import TRAINING_FIELDS, TrainResult, train
 
 __all__ = [
     "CONFIGS",
     "NEUROMOD_BUDGETS",
+    "TRAINING_FIELDS",
     "WALKER_BUDGETS",
     "A2CLagConfig",
     "ConfigError",

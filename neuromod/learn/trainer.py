@@ -78,6 +78,30 @@ UPDATES: dict[str, Callable[..., dict[str, Any]]] = {
 }
 """The algorithm name -> its update function (the one file to read for that algorithm)."""
 
+TRAINING_FIELDS = (
+    "update",
+    "env_steps",
+    "steps_per_s",
+    "reward_per_step",
+    "episodes",
+    "episode_return",
+    "episode_length",
+    "cost_per_step",
+    "episode_cost",
+    "constraint_cost",
+    "budget",
+    "lambda",
+    "lambda_before",
+    "lambda_updated",
+    "eval",
+)
+"""The fields every learner writes on each line of ``metrics.jsonl`` (PPO-Lag and A2C-Lag per
+update, TD3-Lag per epoch; each adds its own losses). The report's training section, the
+MCAP ``/training`` schema and the Rerun ``update`` timeline read these names, and no others:
+``lambda`` and ``constraint_cost`` (J_c in raw units, what the multipliers moved on) per
+constrained channel, ``cost_per_step`` per channel, ``episode_return`` of the training
+episodes, ``eval`` the noise-free evaluation (None when none ran)."""
+
 RESUMABLE_CHANGES = ("total_env_steps", "checkpoint_every")
 """Config fields a resumed run may change (to train longer, or checkpoint more often)."""
 

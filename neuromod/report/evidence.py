@@ -6,7 +6,7 @@ Sources, each optional except where the report says otherwise:
     episodes.mcap           logged steps: example episodes, shield interventions, and an
                             independent re-audit of every logged applied command
     scenario.toml           the resolved scenario, shown verbatim
-    training/metrics.jsonl  one line per learner update (lambdas, costs, return)
+    training/metrics.jsonl  one line per learner update (lambda, constraint_cost, episode_return)
 
 Every verdict is derived here, in one place, so the HTML and Markdown agree: a controller
 passes the hard limits only if the runner's independent count is zero AND the re-audit of

@@ -186,7 +186,10 @@ def training_curves(
     budgets: dict[str, float],
     trajectories: dict[str, list[tuple[int, dict[str, float]]]],
 ) -> Figure | None:
-    """Lambda and mean cost per channel over training (from metrics.jsonl), and the return.
+    """Lambda and the priced cost per channel over training (from metrics.jsonl), and the
+    training episodes' return: the learner's own fields, ``lambda``, ``constraint_cost``
+    (``cost_per_step`` where a line has none) and ``episode_return``
+    (``neuromod.learn.TRAINING_FIELDS``).
 
     Without metrics.jsonl, the summary's lambda trajectories alone.
     """
@@ -196,9 +199,11 @@ def training_curves(
         use_steps = all("env_steps" in r for r in rows)
         x = np.array([r["env_steps"] if use_steps else r["update"] for r in rows], dtype=float)
         xlabel = "environment steps" if use_steps else "learner update"
-        lam = _series(rows, "lambdas")
-        cost = _series(rows, "costs")
-        ret = np.array([_num(r.get("return")) for r in rows], dtype=float)
+        lam = _series(rows, "lambda")
+        cost = _series(
+            [{"c": r.get("constraint_cost") or r.get("cost_per_step")} for r in rows], "c"
+        )
+        ret = np.array([_num(r.get("episode_return")) for r in rows], dtype=float)
         with matplotlib.rc_context(_STYLE):
             fig = _new_figure(9.0, 3.2)
             a1, a2, a3 = fig.subplots(1, 3)
@@ -209,9 +214,9 @@ def training_curves(
                 a2.plot(x, y, color=f"C{i}", label=ch)
                 if ch in budgets:
                     a2.axhline(budgets[ch], color=f"C{i}", ls="--", lw=0.8)
-            a2.set_title("mean cost per channel (dashed: budget)")
+            a2.set_title("priced cost per channel (dashed: budget)")
             a3.plot(x, ret, color="0.2")
-            a3.set_title("return")
+            a3.set_title("training episodes' return")
             for a in (a1, a2, a3):
                 a.set_xlabel(xlabel)
             if lam:

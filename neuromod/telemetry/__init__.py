@@ -3,7 +3,7 @@
     with RunRecorder(run_dir) as rec:
         rec.log_step("cdbs", patient=0, episode=0, t_s=0.02, measured=..., ...)
         rec.log_episode("cdbs", 0, 0, {"teed_pct_of_cdbs": 100.0})
-        rec.log_training(3, {"env_steps": 6144, "lambdas": {...}, "costs": {...}, "return": -1.2})
+        rec.log_training(3, metrics_line)   # a line of training/metrics.jsonl, as the learner wrote it
 
 writes ``run_dir/episodes.mcap`` and ``run_dir/episodes.rrd``. A background thread flushes
 both every ``flush_interval_s``, so a killed run loses at most that much of either file, even
@@ -147,7 +147,8 @@ class RunRecorder:
             self._dirty = True
 
     def log_training(self, update: int, metrics: dict) -> None:
-        """Record one learner update: ``lambdas`` and ``costs`` per channel, ``return``, ..."""
+        """Record one learner update: a metrics line as the learner wrote it (``lambda`` and
+        ``constraint_cost`` per channel, ``episode_return``, ...: ``TRAINING_SCHEMA``)."""
         m = {**to_plain(dict(metrics)), "update": int(update)}
         with self._lock:
             self._check_open()

@@ -108,16 +108,39 @@ EPISODE_SCHEMA: dict[str, Any] = {
 TRAINING_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "neuromod.Training",
-    "description": "One learner update; the same fields as a line of training/metrics.jsonl.",
+    "description": (
+        "One learner update: a line of training/metrics.jsonl as the learner wrote it "
+        "(neuromod.learn.TRAINING_FIELDS names the fields every learner writes)."
+    ),
     "type": "object",
     "properties": {
-        "update": {"type": "integer"},
-        "env_steps": {"type": "integer"},
-        "lambdas": _NUM_MAP,
-        "costs": _NUM_MAP,
-        "return": _NUM,
+        "update": {"type": "integer", "description": "1-based update (TD3-Lag: epoch)"},
+        "env_steps": {"type": "integer", "description": "env steps so far, over all envs"},
+        "lambda": {**_NUM_MAP, "description": "multiplier per constrained channel, after"},
+        "lambda_before": {**_NUM_MAP, "description": "multiplier per channel, before"},
+        "budget": {**_NUM_MAP, "description": "budget per constrained channel, raw units"},
+        "constraint_cost": {
+            "type": ["object", "null"],
+            "additionalProperties": _NUM,
+            "description": "J_c per channel the multipliers moved on, raw units (null: none)",
+        },
+        "cost_per_step": {**_NUM_MAP, "description": "mean per-step cost, every channel"},
+        "episode_cost": {
+            "type": ["object", "null"],
+            "additionalProperties": _NUM,
+            "description": "mean summed cost of the episodes that ended (null: none ended)",
+        },
+        "episode_return": {**_NUM, "description": "mean return of the episodes that ended"},
+        "episode_length": {**_NUM, "description": "mean length of the episodes that ended"},
+        "episodes": {"type": "integer", "description": "episodes that ended in the update"},
+        "reward_per_step": _NUM,
+        "steps_per_s": _NUM,
+        "eval": {
+            "type": ["object", "null"],
+            "description": "noise-free evaluation episodes of this update (null: none)",
+        },
     },
-    "required": ["update"],
+    "required": ["update", "env_steps", "lambda", "cost_per_step"],
     "additionalProperties": True,
 }
 

@@ -245,16 +245,15 @@ class RerunView:
     def add_training(self, update: int, metrics: dict[str, Any]) -> None:
         """Log one learner update on the ``update`` timeline."""
         self.rec.set_time("update", sequence=int(update))
-        for kind in ("lambdas", "costs"):
-            d = metrics.get(kind) or {}
+        priced = metrics.get("constraint_cost") or metrics.get("cost_per_step")
+        for path, d in (("/training/lambda", metrics.get("lambda")), ("/training/cost", priced)):
             if not isinstance(d, dict) or not d:
                 continue
-            path = "/training/lambda" if kind == "lambdas" else "/training/cost"
             if path not in self._training_seen:
                 self.rec.log(path, rr.SeriesLines(names=list(d.keys())), static=True)
                 self._training_seen.add(path)
             self.rec.log(path, rr.Scalars([np.nan if v is None else float(v) for v in d.values()]))
-        ret = metrics.get("return")
+        ret = metrics.get("episode_return")
         if isinstance(ret, int | float):
             self.rec.log("/training/return", rr.Scalars([float(ret)]))
         self.rec.reset_time()
