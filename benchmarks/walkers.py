@@ -2,6 +2,7 @@
 
     python benchmarks/walkers.py --json                        # speed, with OmniSafe, same run
     python benchmarks/walkers.py --json --save                 # ... and saves the figures
+    python benchmarks/walkers.py --json --algos ppo_lag --measure 40000   # PPO-Lag's, the same
     python benchmarks/walkers.py --steps 1000000 --seeds 0 1 2 --algos ppo_lag   # table runs
 
 **Quick mode** (no ``--steps``): TD3-Lag on ``neuromod/SafeWalker2dVelocity-v1`` (gymnasium's
@@ -191,15 +192,20 @@ def fp32_peak_gflops() -> float | None:
     return 2 * lanes * 2 * mhz[0] / 1e3
 
 
-def omnisafe_speed(python: Path, env_id: str, warmup: int, steps: int, threads: int) -> dict:
-    """OmniSafe 0.5.0's TD3Lag timed by the anchor script, in its own venv (one JSON line)."""
+def omnisafe_speed(
+    python: Path, env_id: str, warmup: int, steps: int, threads: int, algo: str = "TD3Lag"
+) -> dict:
+    """OmniSafe 0.5.0's ``algo`` timed by the anchor script, in its own venv (one JSON line);
+    on-policy algorithms ignore ``warmup`` and time ``steps`` in epochs of 20 000."""
     if not python.exists() or not ANCHOR_SCRIPT.exists():
         raise SystemExit(
             f"benchmarks/walkers.py: --omnisafe-python {python} or {ANCHOR_SCRIPT} not found "
             "(build it with ../shared/anchors/omnisafe-venv.sh; or pass --no-omnisafe)"
         )
-    cmd = [str(python), str(ANCHOR_SCRIPT), "--algo", "TD3Lag", "--env", SAFETY_GYMNASIUM[env_id]]
+    cmd = [str(python), str(ANCHOR_SCRIPT), "--algo", algo, "--env", SAFETY_GYMNASIUM[env_id]]
     cmd += ["--warmup", str(warmup), "--steps", str(steps), "--threads", str(threads)]
+    if algo == "PPOLag":
+        cmd += ["--epoch", "20000"]  # PPOLag's own steps_per_epoch
     out = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -258,6 +264,51 @@ def speed(
         "machine": machine(),
         "date": today(),
     }
+
+
+def ppo_speed(env_id: str, steps: int, threads: int, omnisafe_python: Path | None) -> dict:
+    """PPO-Lag's env steps per second over whole updates (collecting and updating: the
+    table's configuration, 8 envs x 1000 steps per rollout), with OmniSafe's PPOLag (its own
+    defaults: one env, 20 000-step epochs of 40 minibatch passes of 64) timed between two
+    timings of ours, the same env steps each."""
+    from neuromod.learn import train
+
+    def ours() -> dict:
+        cfg = ppo_config(steps, 0, env_id)
+        cfg = type(cfg).from_dict({**cfg.to_dict(), "torch_threads": threads, "eval_every": 0})
+        res = train(cfg, env_id)
+        wall = sum((m["env_steps"] - p) / m["steps_per_s"] for m, p in _with_prev(res.metrics))
+        return {"env_steps_per_s": round(res.env_steps / wall, 1), "env_steps": res.env_steps}
+
+    load_before = round(os.getloadavg()[0], 2)
+    before = ours()
+    anchor = (
+        None
+        if omnisafe_python is None
+        else omnisafe_speed(omnisafe_python, env_id, 0, steps, threads, algo="PPOLag")
+    )
+    after = ours()
+    mean = float(np.mean([before["env_steps_per_s"], after["env_steps_per_s"]]))
+    return {
+        "env_id": env_id,
+        "algo": "ppo_lag",
+        "torch_threads": threads,
+        "load_average_1min_before": load_before,
+        "load_average_1min_after": round(os.getloadavg()[0], 2),
+        "runs": {"ours_before_omnisafe": before, "ours": after},
+        "omnisafe": anchor,
+        "speedup_vs_omnisafe_same_run": None
+        if anchor is None
+        else round(mean / anchor["env_steps_per_s"], 2),
+        "speedup_basis": "mean of our two timings (before and after OmniSafe's) over OmniSafe's",
+        "goal_speedup": GOAL_SPEEDUP,
+        "machine": machine(),
+        "date": today(),
+    }
+
+
+def _with_prev(metrics: list[dict]) -> list[tuple[dict, int]]:
+    return [(m, metrics[i - 1]["env_steps"] if i else 0) for i, m in enumerate(metrics)]
 
 
 def _time_ours(env_id: str, warmup: int, steps: int, precision: str, threads: int) -> dict:
@@ -549,6 +600,15 @@ def main() -> None:
     ap.add_argument("--save", action="store_true", help="quick mode: save walkers_speed.json")
     args = ap.parse_args()
 
+    if args.steps is None and args.algos == ["ppo_lag"]:
+        anchor = None if args.no_omnisafe else args.omnisafe_python
+        res = ppo_speed(args.envs[0], args.measure, args.threads, anchor)
+        print(f"PPO-Lag: {res['runs']}; OmniSafe PPOLag: {res['omnisafe']}")
+        if args.save:
+            RESULTS.mkdir(parents=True, exist_ok=True)
+            (RESULTS / "walkers_speed_ppo.json").write_text(json.dumps(res, indent=2) + "\n")
+        print(json.dumps(res))
+        return
     if args.steps is None:
         anchor = None if args.no_omnisafe else args.omnisafe_python
         res = speed(WALKER2D, args.warmup, args.measure, args.precision, args.threads, anchor)
