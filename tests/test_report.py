@@ -305,7 +305,9 @@ def test_a_killed_run_without_summary_still_reports_its_logged_steps(tmp_path, r
     data = (run / "episodes.mcap").read_bytes()
     (tmp_path / "episodes.mcap").write_bytes(data[: len(data) // 2])
     (tmp_path / "training").mkdir()
-    (tmp_path / "training" / "metrics.jsonl").write_text('{"update": 0, "episode_return": -1}\n{"upd')
+    (tmp_path / "training" / "metrics.jsonl").write_text(
+        '{"update": 0, "episode_return": -1}\n{"upd'
+    )
     html = build_report(tmp_path)[0].read_text()
     assert "No summary.json" in html and "was not closed" in html and "last line is cut" in html
     ev = load_run(tmp_path)
