@@ -536,6 +536,8 @@ def table_run(
         tag = "" if (price, price_policy) == ("ours", "behaviour") else f"_{price}_{price_policy}"
     else:
         cfg = ppo_config(steps, seed, env_id)
+    if steps != 1_000_000:  # the table's 10^6 runs keep their plain names
+        tag += f"_{steps / 1e6:g}M"
     name = f"walkers_{short}_{algo}{tag}_seed{seed}"
     run_dir = out / "runs" / name
     t0 = time.perf_counter()
