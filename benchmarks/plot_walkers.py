@@ -35,6 +35,9 @@ def load_runs(envs: list[str] | None) -> dict[tuple[str, str], list[dict]]:
                 or run.get("price_policy", "behaviour") != "behaviour"
             ):
                 tag += f"_{run['price']}_{run['price_policy']}"
+            total = run.get("config", {}).get("total_env_steps", 1_000_000)
+            if total != 1_000_000:
+                tag += f"_{total / 1e6:g}M"
             groups[(run["env_id"], tag)].append(run)
     return {k: sorted(v, key=lambda r: r["seed"]) for k, v in groups.items()}
 
