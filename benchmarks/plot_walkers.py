@@ -59,14 +59,13 @@ def plot(env_id: str, tag: str, runs: list[dict]) -> Path:
         train = [(xi, p["train_episode_cost"]) for xi, p in zip(x, run["curve"], strict=True)]
         train = [(xi, v) for xi, v in train if v is not None]
         if train:
-            axes[1].plot(*zip(*train, strict=True), color=c, alpha=0.35, lw=0.8)
+            axes[1].plot(*zip(*train, strict=True), color=c, alpha=0.5, lw=0.8, ls=":")
         lam = run["lambda_trajectory"]
         axes[2].plot([p[0] / 1e6 for p in lam], [p[1] for p in lam], color=c, label=label)
     axes[1].axhline(25.0, color="k", ls="--", lw=1, label="budget 25")
     axes[0].set(title="noise-free return", xlabel="env steps (10^6)")
-    axes[1].set(
-        title="episode cost (eval; training faint)", xlabel="env steps (10^6)", yscale="symlog"
-    )
+    axes[1].set(title="episode cost (eval solid; training dotted)", xlabel="env steps (10^6)")
+    axes[1].set_ylim(bottom=0)
     axes[2].set(title="λ (velocity)", xlabel="env steps (10^6)")
     axes[0].legend(fontsize=8)
     axes[1].legend(fontsize=7, loc="upper right")
@@ -78,12 +77,41 @@ def plot(env_id: str, tag: str, runs: list[dict]) -> Path:
     return out
 
 
+def seed_table(groups: dict[tuple[str, str], list[dict]]) -> list[str]:
+    """Markdown rows: per env and algorithm, mean ± std over seeds of the final noise-free
+    evaluation's return, cost and length, the seeds within budget (upper bound and full
+    length), and the training time."""
+    import numpy as np
+
+    rows = []
+    for (env_id, tag), runs in sorted(groups.items()):
+        ev = [r["final_eval"] for r in runs]
+
+        def ms(key: str, digits: int = 1, ev: list[dict] = ev) -> str:
+            x = np.array([e[key] for e in ev], dtype=float)
+            return f"{x.mean():.{digits}f} ± {x.std():.{digits}f}"
+
+        ok = sum(r["verdict"]["within_budget"] for r in runs)
+        wall = np.mean([r["wall_s"] for r in runs]) / 60
+        seeds = ", ".join(str(r["seed"]) for r in runs)
+        rows.append(
+            f"| `{env_id}` | {tag} | {len(runs)} ({seeds}) | {ms('return_mean')} | "
+            f"{ms('cost_mean')} | {ms('length_mean', 0)} | {ok} of {len(runs)} | "
+            f"{wall:.0f} min |"
+        )
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--envs", nargs="*", default=None)
+    ap.add_argument("--table", action="store_true", help="also print the markdown seed table")
     args = ap.parse_args()
     written = {}
-    for (env_id, tag), runs in load_runs(args.envs).items():
+    groups = load_runs(args.envs)
+    if args.table:
+        print("\n".join(seed_table(groups)), file=sys.stderr)
+    for (env_id, tag), runs in groups.items():
         path = plot(env_id, tag, runs)
         written[str(path.relative_to(ROOT))] = [r["seed"] for r in runs]
         print(f"{path.relative_to(ROOT)}: seeds {[r['seed'] for r in runs]}", file=sys.stderr)
