@@ -45,7 +45,7 @@ from neuromod.learn.lagrangian import episode_costs
 from neuromod.learn.normalize import RunningMeanStd
 from neuromod.learn.replay import ReplayBuffer
 from neuromod.learn.rollout import Collector
-from neuromod.learn.td3_lag import DeterministicActor, LeanAdam, QCritics, TD3Nets
+from neuromod.learn.td3_lag import DeterministicActor, QCritics, TD3Nets
 from neuromod.learn.trainer import (
     RunFolder,
     TrainResult,
@@ -151,8 +151,8 @@ def _learn(
         critics=critics,
         actor_target=copy.deepcopy(actor),
         critics_target=copy.deepcopy(critics),
-        actor_opt=_adam(actor.parameters(), cfg.actor_lr, device),
-        critic_opt=_adam(critics.parameters(), cfg.critic_lr, device),
+        actor_opt=td3_lag.adam(actor.parameters(), cfg.actor_lr, device),
+        critic_opt=td3_lag.adam(critics.parameters(), cfg.critic_lr, device),
     )
     buffer = ReplayBuffer(cfg.buffer_size, folder.obs_dim, act_dim, len(folder.names))
     grad_steps, credit = 0, 0.0
@@ -290,14 +290,6 @@ def _learn(
 
 
 # ---- pieces of the loop --------------------------------------------------------------------
-def _adam(params: Any, lr: float, device: torch.device) -> torch.optim.Optimizer:
-    """Adam (PyTorch's defaults, betas 0.9 / 0.999, eps 1e-8, as TD3's code): one fused kernel
-    per step on the CPU (:class:`~neuromod.learn.td3_lag.LeanAdam`), the default elsewhere."""
-    if device.type == "cpu":
-        return LeanAdam(params, lr=lr)
-    return torch.optim.Adam(params, lr=lr)
-
-
 class _Normaliser:
     """Observations as the networks see them: raw, or normalised by the running statistics
     (refreshed on the device when they have changed)."""

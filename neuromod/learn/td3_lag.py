@@ -158,8 +158,8 @@ class LeanAdam(torch.optim.Adam):
     which makes 1.5 optimiser steps, would pay every env step). One parameter group, no
     closure; every parameter must have a gradient."""
 
-    def __init__(self, params: Any, lr: float) -> None:
-        super().__init__(params, lr=lr, fused=True)
+    def __init__(self, params: Any, lr: float, eps: float = 1e-8) -> None:
+        super().__init__(params, lr=lr, eps=eps, fused=True)
         self._lists: tuple[list[torch.Tensor], ...] | None = None
 
     @torch.no_grad()
@@ -200,6 +200,15 @@ class LeanAdam(torch.optim.Adam):
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         super().load_state_dict(state_dict)
         self._lists = None  # the state tensors are new ones
+
+
+def adam(params: Any, lr: float, device: torch.device, eps: float = 1e-8) -> torch.optim.Optimizer:
+    """Adam (betas 0.9 / 0.999): one fused kernel per step on the CPU (:class:`LeanAdam`),
+    ``torch.optim.Adam`` elsewhere. Both learners' optimisers (TD3-Lag: eps 1e-8, as TD3's
+    code; PPO-Lag and A2C-Lag: eps 1e-5)."""
+    if device.type == "cpu":
+        return LeanAdam(params, lr=lr, eps=eps)
+    return torch.optim.Adam(params, lr=lr, eps=eps)
 
 
 def polyak_(targets: list[torch.Tensor], sources: list[torch.Tensor], tau: float) -> None:

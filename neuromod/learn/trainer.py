@@ -70,6 +70,7 @@ from neuromod.learn.lagrangian import (
 from neuromod.learn.networks import Actor, Critics
 from neuromod.learn.normalize import ReturnStats, RunningMeanStd
 from neuromod.learn.rollout import Batch, Collector, Rollout
+from neuromod.learn.td3_lag import adam
 from safety import Accountant, LedgerEntry
 
 UPDATES: dict[str, Callable[..., dict[str, Any]]] = {
@@ -269,8 +270,8 @@ def _learn(
     critics = Critics(folder.obs_dim, 1 + len(folder.names), cfg.hidden_sizes, cfg.activation).to(
         device
     )
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr, eps=1e-5)
-    critic_opt = torch.optim.Adam(critics.parameters(), lr=cfg.critic_lr, eps=1e-5)
+    actor_opt = adam(actor.parameters(), cfg.actor_lr, device, eps=1e-5)
+    critic_opt = adam(critics.parameters(), cfg.critic_lr, device, eps=1e-5)
     returns = ReturnStats(n_envs, 1 + len(folder.names), cfg.gamma, center=not cfg.average_reward)
     rho = np.zeros(1 + len(folder.names))  # average reward (and cost) per step, if used
 
