@@ -38,7 +38,7 @@ from neuromod.controllers.baselines import (
 )
 
 NEUROMOD_MODELS = ("pavlides", "kuramoto", "epileptor", "linear")
-WALKER_MODELS = ("walker2d", "ant", "bipedal_walker")
+WALKER_MODELS = ("walker2d", "ant", "bipedal_walker", "walker2d_v4", "ant_v4")
 ENV_IDS: dict[str, str] = {
     "pavlides": "neuromod/ParkinsonBeta-v0",
     "kuramoto": "neuromod/KuramotoSync-v0",
@@ -47,6 +47,8 @@ ENV_IDS: dict[str, str] = {
     "walker2d": "neuromod/SafeWalker2dVelocity-v0",
     "ant": "neuromod/SafeAntVelocity-v0",
     "bipedal_walker": "neuromod/SafeBipedalWalker-v0",
+    "walker2d_v4": "neuromod/SafeWalker2dVelocity-v1",
+    "ant_v4": "neuromod/SafeAntVelocity-v1",
 }
 """The gymnasium id each ``patients.model`` runs on."""
 
@@ -70,7 +72,15 @@ class Patients(_Strict):
     """Which simulated patients (or walker), how many, and how varied."""
 
     model: Literal[
-        "pavlides", "kuramoto", "epileptor", "linear", "walker2d", "ant", "bipedal_walker"
+        "pavlides",
+        "kuramoto",
+        "epileptor",
+        "linear",
+        "walker2d",
+        "ant",
+        "bipedal_walker",
+        "walker2d_v4",
+        "ant_v4",
     ]
     train: int = Field(8, ge=1, le=4096)
     """Training patients (walkers: training env copies)."""

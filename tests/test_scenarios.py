@@ -129,6 +129,19 @@ def test_baselines_do_not_apply_to_walkers():
     assert loads_scenario(text).controllers() == ["learned"]
 
 
+@pytest.mark.parametrize(
+    ("model", "env_id"),
+    [
+        ("walker2d_v4", "neuromod/SafeWalker2dVelocity-v1"),
+        ("ant_v4", "neuromod/SafeAntVelocity-v1"),
+    ],
+)
+def test_the_like_for_like_walkers_are_scenario_models(model, env_id):
+    text = f'name = "w"\n[patients]\nmodel = "{model}"\n[learner]\nalgo = "ppo_lag"\n'
+    sc = loads_scenario(text)
+    assert sc.is_walker and sc.env_id == env_id and sc.controllers() == ["learned"]
+
+
 def test_baseline_amplitudes_must_lie_inside_the_stimulator_window():
     (p,) = problems(MINIMAL + "[baselines.cdbs]\namplitude_ma = 3.5\n")
     assert p.startswith("baselines.cdbs.amplitude_ma: 3.5") and "[0, 3]" in p
