@@ -277,7 +277,7 @@ def ppo_speed(env_id: str, steps: int, threads: int, omnisafe_python: Path | Non
         cfg = ppo_config(steps, 0, env_id)
         cfg = type(cfg).from_dict({**cfg.to_dict(), "torch_threads": threads, "eval_every": 0})
         res = train(cfg, env_id)
-        wall = sum((m["env_steps"] - p) / m["steps_per_s"] for m, p in _with_prev(res.metrics))
+        wall = sum(_epoch_steps(res.metrics, m) / m["steps_per_s"] for m in res.metrics)
         return {"env_steps_per_s": round(res.env_steps / wall, 1), "env_steps": res.env_steps}
 
     load_before = round(os.getloadavg()[0], 2)
@@ -305,10 +305,6 @@ def ppo_speed(env_id: str, steps: int, threads: int, omnisafe_python: Path | Non
         "machine": machine(),
         "date": today(),
     }
-
-
-def _with_prev(metrics: list[dict]) -> list[tuple[dict, int]]:
-    return [(m, metrics[i - 1]["env_steps"] if i else 0) for i, m in enumerate(metrics)]
 
 
 def _time_ours(env_id: str, warmup: int, steps: int, precision: str, threads: int) -> dict:
@@ -437,24 +433,25 @@ def learning_curve(metrics: list[dict[str, Any]]) -> list[dict[str, Any]]:
         ev = m.get("eval")
         if not ev:
             continue
-
-        def wmean(xs: list[tuple[float, int]]) -> float | None:
-            w = sum(k for _, k in xs)
-            return round(sum(x * k for x, k in xs) / w, 2) if w else None
-
         curve.append(
             {
                 "env_steps": m["env_steps"],
                 "eval_return": round(ev["return_mean"], 2),
                 "eval_cost": round(ev["cost_mean"]["velocity"], 2),
                 "eval_length": round(ev["length_mean"], 1),
-                "train_episode_return": wmean(ret),
-                "train_episode_cost": wmean(cost),
+                "train_episode_return": _weighted_mean(ret),
+                "train_episode_cost": _weighted_mean(cost),
                 "lambda": {k: round(v, 5) for k, v in m["lambda"].items()},
             }
         )
         ret, cost = [], []
     return curve
+
+
+def _weighted_mean(xs: list[tuple[float, int]]) -> float | None:
+    """The mean of per-update means, each weighted by its episode count (None: none)."""
+    w = sum(k for _, k in xs)
+    return round(sum(x * k for x, k in xs) / w, 2) if w else None
 
 
 def lambda_trajectory(metrics: list[dict[str, Any]], points: int = 200) -> list[list[float]]:

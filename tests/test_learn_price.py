@@ -108,7 +108,7 @@ def test_error_clip_must_be_positive_and_finite(bad):
 
 # ---- the cost window, centring -----------------------------------------------------------------
 def test_the_cost_window_averages_the_last_n_episodes_across_updates():
-    w = CostWindow(3, 1)
+    w = CostWindow(3)
     cfg = TD3LagConfig(budgets=WALKER_BUDGETS, cost_mode="per_episode", cost_window=3)
     ep = [{"cost": np.array([c]), "length": 1000} for c in (10.0, 40.0)]
     assert episode_costs(cfg, ep, np.array([0]), w) == pytest.approx([25.0])
@@ -116,7 +116,7 @@ def test_the_cost_window_averages_the_last_n_episodes_across_updates():
     ep2 = [{"cost": np.array([c]), "length": 1000} for c in (1.0, 4.0)]
     assert episode_costs(cfg, ep2, np.array([0]), w) == pytest.approx([(40 + 1 + 4) / 3])
     state = w.state_dict()
-    w2 = CostWindow(3, 1)
+    w2 = CostWindow(3)
     w2.load_state_dict(state)
     assert w2.add([]) == pytest.approx([15.0])
 

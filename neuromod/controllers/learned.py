@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from neuromod.learn.checkpoint import load_checkpoint
-from neuromod.learn.networks import Actor
+from neuromod.learn.ensemble import tanh_
+from neuromod.learn.networks import Actor, Tanh
 from neuromod.learn.td3_lag import DeterministicActor
 
 
@@ -110,6 +111,8 @@ def _layers(mlp: torch.nn.Sequential) -> list[tuple]:
     for layer in mlp:
         if isinstance(layer, torch.nn.Linear):
             steps.append(("linear", layer.bias.detach(), layer.weight.detach().t()))
+        elif isinstance(layer, Tanh):  # the learners' tanh (2 sigmoid(2x) - 1), in place
+            steps.append((tanh_,))
         elif isinstance(layer, torch.nn.Tanh | torch.nn.ReLU):
             steps.append((torch.tanh if isinstance(layer, torch.nn.Tanh) else torch.relu,))
         else:

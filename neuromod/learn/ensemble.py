@@ -91,7 +91,7 @@ class FastTanh(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
-        y = torch.sigmoid(x * 2.0).mul_(2.0).sub_(1.0)
+        y = tanh_(x.clone())
         ctx.save_for_backward(y)
         return y
 

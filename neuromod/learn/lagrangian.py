@@ -132,8 +132,8 @@ class CostWindow:
     """The most recent ``size`` priced episodes' costs (constrained channels, raw units):
     J_c is their mean, so one epoch's one or two episodes do not swing the price."""
 
-    def __init__(self, size: int, n_channels: int) -> None:
-        self.size, self.n = int(size), int(n_channels)
+    def __init__(self, size: int) -> None:
+        self.size = int(size)
         self.costs: deque[np.ndarray] = deque(maxlen=self.size)
 
     def add(self, costs: list[np.ndarray]) -> np.ndarray | None:

@@ -239,7 +239,11 @@ def _learn(
                 sums.add_update(*losses)
 
         # Evaluate the noise-free policy when due (the learning curve; the price, if asked).
-        evaluation, eval_episodes = folder.evaluate(epoch, _noise_free_policy(nets.actor, norm))
+        mkldnn.fp32_precision = "none"  # acting: exact float32 products, as in the loop
+        try:
+            evaluation, eval_episodes = folder.evaluate(epoch, nets.actor)
+        finally:
+            mkldnn.fp32_precision = precision
 
         # Price: one multiplier step per epoch (CostError names a NaN channel).
         lambdas_before = accountant.lambdas
@@ -407,20 +411,3 @@ def _constraint_costs(
     if cfg.cost_mode == "per_step":
         return sums.per_step_cost()[index] if sums.steps else None
     return episode_costs(cfg, episodes, index, window)
-
-
-def _noise_free_policy(
-    actor: DeterministicActor, norm: _Normaliser
-) -> Callable[[np.ndarray], np.ndarray]:
-    """mu(s) on the box, from raw observations (exact float32 products: one env at a time)."""
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        mkldnn = torch.backends.mkldnn.matmul
-        precision = mkldnn.fp32_precision
-        mkldnn.fp32_precision = "none"
-        try:
-            return actor.deterministic(norm.numpy(obs)).cpu().numpy()
-        finally:
-            mkldnn.fp32_precision = precision
-
-    return act

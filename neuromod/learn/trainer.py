@@ -352,7 +352,7 @@ def _learn(
         }
         m.update(losses)
         m["explained_variance"] = _explained_variance(batch)
-        m["eval"] = folder.evaluate(update, _gaussian_mean_policy(actor, obs_rms, cfg, device))[0]
+        m["eval"] = folder.evaluate(update, actor)[0]
         folder.record(m)
         if folder.due(update + 1, n_updates):
             folder.save(
@@ -373,20 +373,6 @@ def _learn(
 
 
 # ---- pieces of the loop --------------------------------------------------------------------
-def _gaussian_mean_policy(
-    actor: Actor, obs_rms: RunningMeanStd | None, cfg: LearnerConfig, device: torch.device
-) -> Callable[[np.ndarray], np.ndarray]:
-    """The deterministic policy (the Gaussian's mean on the box) on raw observations,
-    normalised with the current statistics (not updated by the evaluation)."""
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        o = obs if obs_rms is None else obs_rms.normalize(obs, cfg.obs_clip)
-        x = torch.from_numpy(np.asarray(o, dtype=np.float32)).to(device)
-        return actor.deterministic(x).cpu().numpy()
-
-    return act
-
-
 def _batch(
     rollout: Rollout,
     channels: np.ndarray,
@@ -547,11 +533,8 @@ class RunFolder:
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.collector = collector_type(env, autoreset_mode(env), self.all_costs)
         self.offset = cost_offsets(cfg, self.budgets, self.scale, episode_limit(env))
-        self.window = (
-            CostWindow(cfg.cost_window, len(self.names))
-            if cfg.cost_mode == "per_episode" and cfg.cost_window
-            else None
-        )
+        # (the config allows a window only with per-episode budgets)
+        self.window = CostWindow(cfg.cost_window) if cfg.cost_window else None
         self.eval_collector = (
             None
             if eval_env is None
@@ -591,12 +574,14 @@ class RunFolder:
         return start, env_steps
 
     def evaluate(
-        self, update: int, act: Callable[[np.ndarray], np.ndarray]
+        self, update: int, actor: Any
     ) -> tuple[dict[str, Any] | None, list[dict[str, Any]]]:
         """After update ``update`` (0-based), when an evaluation is due (``eval_every``):
-        ``eval_episodes`` noise-free episodes of ``act`` on the evaluation env, each reset
-        with its own seed from (run seed, update, episode), so a resumed run repeats them;
-        ``(summary for the metrics, the episodes)``, or ``(None, [])`` when none is due."""
+        ``eval_episodes`` noise-free episodes of ``actor`` as the deployable controller
+        (:meth:`controller`, with the current observation statistics) on the evaluation
+        env, each reset with its own seed from (run seed, update, episode), so a resumed run
+        repeats them; ``(summary for the metrics, the episodes)``, or ``(None, [])`` when
+        none is due."""
         every = self.cfg.eval_every
         if self.eval_collector is None or (update + 1) % every:
             return None, []
@@ -604,6 +589,7 @@ class RunFolder:
             int(np.random.SeedSequence([self.cfg.seed, update, k, 0xE7A1]).generate_state(1)[0])
             for k in range(self.cfg.eval_episodes)
         ]
+        act = self.controller(actor).act
         episodes = noise_free_episodes(self.eval_collector, act, seeds, self.eval_limit)
         return episode_summary(episodes, self.all_costs), episodes
 
@@ -645,15 +631,21 @@ class RunFolder:
         }
         save_checkpoint(self.checkpoint, state)
 
-    def result(self, actor: Any, critics: Any, env_steps: int, updates: int) -> TrainResult:
-        """The run's :class:`TrainResult`, with the deployable controller."""
+    def controller(self, actor: Any) -> Any:
+        """``actor`` as a :class:`~neuromod.controllers.learned.LearnedController` behind the
+        current observation statistics (deterministic: what is deployed and evaluated)."""
         from neuromod.controllers.learned import LearnedController  # (it imports neuromod.learn)
 
-        rms, ckpt = self.obs_rms, self.checkpoint
+        rms = self.obs_rms
         mean, var = (rms.mean, rms.var) if rms is not None else (None, None)
+        return LearnedController(actor, mean, var, self.cfg.obs_clip)
+
+    def result(self, actor: Any, critics: Any, env_steps: int, updates: int) -> TrainResult:
+        """The run's :class:`TrainResult`, with the deployable controller."""
+        ckpt = self.checkpoint
         return TrainResult(
             config=self.cfg,  # type: ignore[arg-type]
-            controller=LearnedController(actor, mean, var, self.cfg.obs_clip),
+            controller=self.controller(actor),
             actor=actor,
             critics=critics,
             accountant=self.accountant,
