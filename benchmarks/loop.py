@@ -59,7 +59,9 @@ def chain(loop, z, lfp, u_rec, shield, ctrl, warmup: int) -> dict[str, np.ndarra
     """Time every stage of the device step over the recording; per-step ns arrays."""
     from neuromod.estimation import Estimator
 
-    loop.estimator = Estimator(loop.arx, loop.oscillator)
+    loop.estimator = Estimator(
+        loop.arx, loop.oscillator, initial_level=loop.level_off, initial_var=loop.level_off_var
+    )
     est = loop.estimator
     n = len(z)
     t_est, t_pol, t_sh, t_step = (np.empty(n, np.int64) for _ in range(4))

@@ -236,7 +236,8 @@ def _print_summary(result) -> None:
         if walker
         else ["controller", "biomarker % off", "TEED % cDBS", "in window %"]
     )
-    for c in [*cols, "shield", "violations", "budgets"]:
+    shield_col = "shield (count)" if walker else "shield % periods"
+    for c in [*cols, shield_col, "violations", "budgets (95 % bound)"]:
         t.add_column(c, no_wrap=c == "controller")
 
     def f(m: Any) -> str:
@@ -246,8 +247,20 @@ def _print_summary(result) -> None:
         return f"{m['mean']:.1f}" if lo is None else f"{m['mean']:.1f} ±{(hi - lo) / 2:.1f}"
 
     for name, m in summary["controllers"].items():
-        failed = [k for k, ok in m.get("budgets_met", {}).items() if not ok]
-        budgets = "pass" if not failed else "over: " + ", ".join(failed)
+        verdicts = m.get("budget_verdicts") or {
+            k: "pass" if ok else "fail" for k, ok in m.get("budgets_met", {}).items()
+        }
+        over = [k for k, v in verdicts.items() if v == "fail"]
+        unsure = [k for k, v in verdicts.items() if v == "uncertain"]
+        budgets = (
+            ", ".join(
+                [
+                    *(["over: " + ", ".join(over)] if over else []),
+                    *(["uncertain: " + ", ".join(unsure)] if unsure else []),
+                ]
+            )
+            or "pass"
+        )
         keys = (
             ["episode_return", "velocity"]
             if walker
@@ -256,7 +269,9 @@ def _print_summary(result) -> None:
         t.add_row(
             name,
             *(f(m.get(k)) for k in keys),
-            str(m["shield_interventions"]["total"]),
+            str(m["shield_interventions"]["total"])
+            if walker or "shield_interventions_pct" not in m
+            else f(m["shield_interventions_pct"]),
             str(m["hard_limit_violations"]["total"]),
             budgets,
         )

@@ -660,9 +660,18 @@ class Estimator:
         *,
         gate_p: float = 0.9999,
         max_rejections: int = 5,
+        initial_level: np.ndarray | None = None,
+        initial_var: np.ndarray | None = None,
     ) -> None:
         self.arx = arx
         self.oscillator = oscillator
+        self.initial_level = None if initial_level is None else np.asarray(initial_level, float)
+        """(n,): where each episode's level estimate starts, e.g. the calibration's untreated
+        measured level; None: the ARX model's stationary level (which a poorly identified
+        constant can put far from any level the patient shows)."""
+        self.initial_var = None if initial_var is None else np.asarray(initial_var, float)
+        """(n,): the prior variance of that level, e.g. the calibration's untreated spread (at
+        least ten steps of process noise), so a patient's first measurements pass the gate."""
         F, B, H, Q, R = arx.state_space()
         self.level_kf = BatchKalman(F, H, Q, R, B, gate_p=gate_p, max_rejections=max_rejections)
         self.rhythm_kf = None
@@ -675,13 +684,15 @@ class Estimator:
         self.reset()
 
     def reset(self) -> None:
-        """Back to the prior: the stationary level, wide uncertainty."""
+        """Back to the prior: the initial level (or the stationary one), wide uncertainty."""
         p = self.arx.p
-        lvl = self.arx.stationary_level(0.0)
-        var0 = self.arx.q_var / max(1e-6, 1.0)  # one step of process noise, inflated below
+        lvl = self.arx.stationary_level(0.0) if self.initial_level is None else self.initial_level
+        var0 = 10.0 * self.arx.q_var  # ten steps of process noise
+        if self.initial_var is not None:
+            var0 = np.fmax(var0, self.initial_var)
         self.level_kf.initialize(
             np.repeat(lvl[:, None], p, axis=1),
-            np.tile(np.eye(p), (self.n, 1, 1)) * (10 * var0)[:, None, None],
+            np.tile(np.eye(p), (self.n, 1, 1)) * var0[:, None, None],
         )
         # The level filter's input [1, u_t, ..., u_{t-q+1}], shifted in place every period.
         self._inputs = np.zeros((self.n, 1 + self.arx.q))

@@ -155,7 +155,19 @@ class PatientLoop:
         self.oscillator = fit_oscillator(flat[:, -n_fit:], m.lfp_rate_hz, f0)
         ampl_off = np.sqrt(self.oscillator.q_var / np.maximum(1 - self.oscillator.damping**2, 1e-9))
         self.rhythm_off = np.where(ampl_off > 0, ampl_off, 1.0)
-        self.estimator = Estimator(self.arx, self.oscillator)
+        # Episodes start where the calibration found the patient untreated: the device has been
+        # sensing before the episode, so nothing reacts to a start-up transient.
+        self.level_off_var = np.nan_to_num(np.nanvar(zoff, axis=1), nan=0.0)
+        zcal = z[:, int(0.5 / self.dt_s) + 1 :]
+        with np.errstate(invalid="ignore"):
+            self.calibration_range = np.stack(
+                [np.nanmin(zcal, axis=1), np.nanmax(zcal, axis=1)], axis=1
+            ) / np.abs(self.level_off[:, None])
+        """(n, 2): the measured biomarker's range over the calibration (its first 0.5 s left
+        out), in units of ``level_off``: where an episode's first estimates must lie."""
+        self.estimator = Estimator(
+            self.arx, self.oscillator, initial_level=self.level_off, initial_var=self.level_off_var
+        )
         # Scoring side (ground truth, never shown to the controller).
         toff = np.where(off, truth, np.nan)
         self.truth_off = np.nanmean(toff, axis=1)

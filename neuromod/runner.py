@@ -177,25 +177,38 @@ def _apply_estimator(env: Any, s: Scenario) -> None:
         return
     loop = env.unwrapped.loop
     loop.estimator = Estimator(
-        loop.arx, loop.oscillator, gate_p=e.gate_p, max_rejections=e.max_rejections
+        loop.arx,
+        loop.oscillator,
+        gate_p=e.gate_p,
+        max_rejections=e.max_rejections,
+        initial_level=loop.level_off,
+        initial_var=loop.level_off_var,
     )
 
 
 # ---- statistics ----------------------------------------------------------------------------
 def mean_ci95(values: Any) -> dict[str, Any]:
-    """``{"mean", "ci95": [lo, hi], "n"}``: Student-t interval across the values (patients)."""
+    """``{"mean", "ci95": [lo, hi], "ucb95", "n"}``: the two-sided Student-t 95 % interval
+    across the values (patients) and the one-sided 95 % upper confidence bound
+    mean + t(0.95, n - 1) s / sqrt(n) that budgets are judged on."""
     from scipy import stats
 
     x = np.asarray(values, dtype=float).reshape(-1)
     x = x[np.isfinite(x)]
     n = int(x.size)
     if n == 0:
-        return {"mean": None, "ci95": [None, None], "n": 0}
+        return {"mean": None, "ci95": [None, None], "ucb95": None, "n": 0}
     m = float(x.mean())
     if n == 1:
-        return {"mean": m, "ci95": [m, m], "n": 1}
-    half = float(stats.t.ppf(0.975, n - 1) * x.std(ddof=1) / math.sqrt(n))
-    return {"mean": m, "ci95": [m - half, m + half], "n": n}
+        return {"mean": m, "ci95": [m, m], "ucb95": m, "n": 1}
+    se = float(x.std(ddof=1) / math.sqrt(n))
+    half = float(stats.t.ppf(0.975, n - 1)) * se
+    return {
+        "mean": m,
+        "ci95": [m - half, m + half],
+        "ucb95": m + float(stats.t.ppf(0.95, n - 1)) * se,
+        "n": n,
+    }
 
 
 def _json_float(v: float) -> float | None:
@@ -452,6 +465,7 @@ class NeuromodEvaluator:
             **mean_ci95(a.interventions),
             "total": int(a.interventions.sum()),
         }
+        m["shield_interventions_pct"] = mean_ci95(100.0 * a.interventions / st)
         tot = float(a.interventions.sum())
         some = a.interventions > 0
         m["shield_mean_distance_ma"] = {
@@ -484,14 +498,27 @@ def _pct(x: np.ndarray, ref: np.ndarray) -> np.ndarray:
         return np.where(np.isfinite(ref) & (ref > 0), 100.0 * x / ref, np.nan)
 
 
+BUDGET_PASS, BUDGET_UNCERTAIN, BUDGET_FAIL = "pass", "uncertain", "fail"
+
+
+def budget_verdict(stat: dict[str, Any] | None, budget: float) -> str:
+    """``pass`` when the one-sided 95 % upper bound across patients is within the budget,
+    ``uncertain`` when only the mean is, ``fail`` when the mean is over (or nothing was
+    measured)."""
+    stat = stat or {}
+    mean, ucb = stat.get("mean"), stat.get("ucb95", stat.get("mean"))
+    if mean is None or mean > budget + 1e-12:
+        return BUDGET_FAIL
+    return BUDGET_PASS if ucb is not None and ucb <= budget + 1e-12 else BUDGET_UNCERTAIN
+
+
 def _add_budgets(m: dict[str, Any], budgets: dict[str, float]) -> None:
-    """Each budget against the controller's mean cost across patients (met: mean <= budget)."""
-    met = {}
-    for c, b in budgets.items():
-        v = m.get(c, {}).get("mean")
-        met[c] = bool(v is not None and v <= b + 1e-12)
-    m["budgets_met"] = met
-    m["budgets_pass"] = all(met.values())
+    """Each budget against the controller's cost across patients, judged on the one-sided
+    95 % upper bound (``budget_verdicts``); met only where that bound is within it."""
+    verdicts = {c: budget_verdict(m.get(c), b) for c, b in budgets.items()}
+    m["budget_verdicts"] = verdicts
+    m["budgets_met"] = {c: v == BUDGET_PASS for c, v in verdicts.items()}
+    m["budgets_pass"] = all(m["budgets_met"].values())
 
 
 # ---- evaluation: walkers -----------------------------------------------------------------------

@@ -13,9 +13,12 @@ that value, pooled over the seeds and the other settings' values.
 
 from __future__ import annotations
 
+import base64
 import html as _html
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from neuromod.runner import mean_ci95, write_json
 
@@ -62,6 +65,122 @@ def _stats_of(summaries: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+CLINICAL = ("cdbs", "single_threshold", "dual_threshold", "pi")
+"""The clinical controllers a learned one is compared with (off is the reference, not one)."""
+PAIRED_METRIC = "biomarker_pct_of_off"
+
+
+def _mean_of(entry: dict[str, Any] | None, key: str) -> float | None:
+    v = (entry or {}).get(key)
+    return v.get("mean") if isinstance(v, dict) else None
+
+
+def learned_name(summary: dict[str, Any]) -> str | None:
+    """The learned controller's key in ``controllers`` (its algorithm), if the run has one."""
+    algo = (summary.get("training") or {}).get("algo")
+    return algo if algo in summary.get("controllers", {}) else None
+
+
+def paired_comparison(summary: dict[str, Any], metric: str = PAIRED_METRIC) -> dict[str, Any]:
+    """One run (seed): the learned controller against the best clinical controller inside
+    every budget (judged on the upper bound; lowest mean ``metric``), patient by patient.
+
+    The held-out patients and their noise are the same for every controller of a run, so the
+    per-patient values pair up; the Wilcoxon signed-rank test (two-sided, scipy's exact
+    distribution for small n) asks whether their differences centre on zero.
+    ``at_least_as_good``: the learned mean is at or below the comparator's (None when no
+    clinical controller is inside every budget)."""
+    from scipy import stats
+
+    ctrls = summary.get("controllers", {})
+    learned = learned_name(summary)
+    in_budget = [c for c in CLINICAL if c in ctrls and ctrls[c].get("budgets_pass")]
+    ranked = sorted(
+        (c for c in in_budget if _mean_of(ctrls[c], metric) is not None),
+        key=lambda c: _mean_of(ctrls[c], metric),
+    )
+    best = ranked[0] if ranked else None
+    row: dict[str, Any] = {
+        "seed": summary.get("seed"),
+        "metric": metric,
+        "learned": learned,
+        "learned_budgets_pass": bool(learned and ctrls[learned].get("budgets_pass")),
+        "learned_budget_verdicts": (ctrls.get(learned) or {}).get("budget_verdicts"),
+        "clinical_in_budget": in_budget,
+        "best_clinical": best,
+        "learned_mean": _mean_of(ctrls.get(learned), metric),
+        "clinical_mean": _mean_of(ctrls.get(best), metric) if best else None,
+        "learned_energy_pct": _mean_of(ctrls.get(learned), "teed_pct_of_cdbs"),
+        "clinical_energy_pct": _mean_of(ctrls.get(best), "teed_pct_of_cdbs") if best else None,
+        "at_least_as_good": None,
+        "wilcoxon": None,
+    }
+    if learned is None or best is None:
+        return row
+    row["at_least_as_good"] = bool(row["learned_mean"] <= row["clinical_mean"] + 1e-12)
+    x = ((ctrls[learned].get("per_patient") or {}).get(metric)) or []
+    y = ((ctrls[best].get("per_patient") or {}).get(metric)) or []
+    if len(x) == len(y) and x:
+        d = np.asarray(x, float) - np.asarray(y, float)
+        d = d[np.isfinite(d)]
+        w: dict[str, Any] = {"n": int(d.size), "median_difference": None}
+        if d.size:
+            w["median_difference"] = float(np.median(d))
+        if d.size and np.any(d != 0):
+            res = stats.wilcoxon(d, alternative="two-sided")
+            w["statistic"], w["p_value"] = float(res.statistic), float(res.pvalue)
+        else:
+            w["statistic"], w["p_value"] = None, None
+        row["wilcoxon"] = w
+    return row
+
+
+def _paired_of(summaries: list[dict[str, Any]]) -> dict[str, Any] | None:
+    rows = [paired_comparison(s) for s in summaries if learned_name(s)]
+    if not rows:
+        return None
+    compared = [r for r in rows if r["at_least_as_good"] is not None]
+    return {
+        "rows": rows,
+        "learned_in_budget": {
+            "passed": sum(r["learned_budgets_pass"] for r in rows),
+            "runs": len(rows),
+        },
+        "at_least_as_good": {
+            "yes": sum(bool(r["at_least_as_good"]) for r in compared),
+            "compared": len(compared),
+            "runs": len(rows),
+        },
+    }
+
+
+def _points_of(summaries: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per run and controller: the picture's coordinates and each budgeted channel's mean
+    and upper bound against its budget."""
+    out = []
+    for s in summaries:
+        budgets = s.get("budgets") or {}
+        for ctrl, e in s.get("controllers", {}).items():
+            out.append(
+                {
+                    "seed": s.get("seed"),
+                    "controller": ctrl,
+                    "x": _mean_of(e, "energy") if "energy" in budgets else None,
+                    "teed_pct_of_cdbs": _mean_of(e, "teed_pct_of_cdbs"),
+                    "y": _mean_of(e, PAIRED_METRIC),
+                    "budgets": {
+                        c: {
+                            "mean": _mean_of(e, c),
+                            "ucb95": (e.get(c) or {}).get("ucb95"),
+                            "budget": b,
+                        }
+                        for c, b in budgets.items()
+                    },
+                }
+            )
+    return out
+
+
 def aggregate(
     specs: list[Any],
     runs: dict[str, dict[str, Any]],
@@ -81,6 +200,8 @@ def aggregate(
         done = [summaries[n] for n in g["runs"] if n in summaries]
         g["n_complete"] = len(done)
         g["controllers"] = _stats_of(done)
+        g["paired"] = _paired_of(done)
+        g["points"] = _points_of(done)
     effects: dict[str, list[dict[str, Any]]] = {}
     for path, values in settings.items():
         rows = []
@@ -148,6 +269,122 @@ def _rows(stats: dict[str, Any], cols: list[tuple[str, str]], lead: list[str]) -
     return "".join(out)
 
 
+def figure_png(group: dict[str, Any]) -> bytes | None:
+    """The group's picture: left, suppression (biomarker % of off) against energy (% of the
+    reference cDBS), one small point per seed and controller, the across-seed mean with its
+    95 % interval both ways, the energy budget as a line; right, every budgeted channel per
+    seed as a fraction of its budget (its mean, and its upper bound as the bar's top), the
+    budget the line at 1. None when there is nothing to draw."""
+    from neuromod.report import plots
+
+    pts = [p for p in group.get("points") or [] if p["y"] is not None]
+    if not pts:
+        return None
+    use_energy = all(p["x"] is not None for p in pts)
+    names = list(dict.fromkeys(p["controller"] for p in pts))
+    col = plots.colors(names)
+    fig = plots._new_figure(10.0, 4.0)
+    ax, bx = fig.subplots(1, 2, width_ratios=[1.2, 1.0])
+
+    def xval(p: dict[str, Any]) -> float | None:
+        return 100.0 * p["x"] if use_energy else p["teed_pct_of_cdbs"]
+
+    for name in names:
+        mine = [p for p in pts if p["controller"] == name and xval(p) is not None]
+        if not mine:
+            continue
+        xs = np.array([xval(p) for p in mine], float)
+        ys = np.array([p["y"] for p in mine], float)
+        ax.scatter(xs, ys, s=12, color=col[name], alpha=0.45, linewidths=0)
+        mx, my = mean_ci95(xs), mean_ci95(ys)
+        xerr = [[mx["mean"] - mx["ci95"][0]], [mx["ci95"][1] - mx["mean"]]]
+        yerr = [[my["mean"] - my["ci95"][0]], [my["ci95"][1] - my["mean"]]]
+        ax.errorbar(
+            [mx["mean"]],
+            [my["mean"]],
+            xerr=xerr,
+            yerr=yerr,
+            fmt="o",
+            ms=6,
+            color=col[name],
+            capsize=3,
+            label=f"{name} ({len(mine)} seeds)",
+        )
+    budgets = next((p["budgets"] for p in pts if p["budgets"]), {})
+    if use_energy and "energy" in budgets:
+        e = 100.0 * budgets["energy"]["budget"]
+        ax.axvline(e, color="#c62828", ls="--", lw=1)
+        ax.annotate(
+            f"energy budget {e:.3g} %",
+            (e, 1.0),
+            xycoords=("data", "axes fraction"),
+            ha="left",
+            va="top",
+            fontsize=8,
+            color="#c62828",
+        )
+    ax.set_xlabel("energy (% of the reference cDBS)" if use_energy else "TEED (% of cDBS)")
+    ax.set_ylabel("biomarker (% of off); lower is more suppression")
+    ax.set_title("suppression against energy: one point per seed, mean and 95 % interval")
+    ax.legend(loc="upper right")
+    channels = list(budgets)
+    width = 0.8 / max(len(names), 1)
+    for i, name in enumerate(names):
+        for j, ch in enumerate(channels):
+            vals = [p["budgets"].get(ch) for p in pts if p["controller"] == name]
+            vals = [v for v in vals if v and v["mean"] is not None and v["budget"]]
+            if not vals:
+                continue
+            xpos = j - 0.4 + (i + 0.5) * width
+            means = [v["mean"] / v["budget"] for v in vals]
+            tops = [
+                (v["ucb95"] if v["ucb95"] is not None else v["mean"]) / v["budget"] for v in vals
+            ]
+            bx.vlines([xpos] * len(vals), means, tops, color=col[name], lw=1, alpha=0.6)
+            bx.scatter([xpos] * len(vals), means, s=10, color=col[name])
+    bx.axhline(1.0, color="#c62828", ls="--", lw=1)
+    bx.set_xticks(range(len(channels)), channels)
+    bx.set_yscale("symlog", linthresh=0.1)
+    bx.set_ylabel("cost / budget per seed (dot: mean, bar: to the upper bound)")
+    bx.set_title("budgets: at or below the line on the upper bound passes")
+    return plots.png_bytes(fig)
+
+
+def _paired_html(paired: dict[str, Any] | None) -> str:
+    if not paired:
+        return ""
+    esc = _html.escape
+    rows = []
+    for r in paired["rows"]:
+        w = r.get("wilcoxon") or {}
+        p = w.get("p_value")
+        rows.append(
+            "<tr>"
+            f"<td>{esc(str(r['seed']))}</td>"
+            f"<td>{'yes' if r['learned_budgets_pass'] else 'no'}</td>"
+            f"<td>{esc(r['best_clinical'] or 'none in budget')}</td>"
+            f"<td>{_fmt(r['learned_mean'])}</td><td>{_fmt(r['clinical_mean'])}</td>"
+            f"<td>{_fmt(r['learned_energy_pct'])}</td><td>{_fmt(r['clinical_energy_pct'])}</td>"
+            f"<td>{_fmt(w.get('median_difference'))}</td>"
+            f"<td>{_fmt(w.get('statistic'))}</td><td>{_fmt(p)}</td><td>{_fmt(w.get('n'))}</td>"
+            f"<td>{'-' if r['at_least_as_good'] is None else ('yes' if r['at_least_as_good'] else 'no')}</td>"
+            "</tr>"
+        )
+    li, ag = paired["learned_in_budget"], paired["at_least_as_good"]
+    return (
+        "<h4>Learned against the best clinical controller inside every budget, per seed</h4>"
+        "<p><small>Paired over the held-out patients (the same patients and noise for every "
+        "controller): the Wilcoxon signed-rank test, two-sided, on the per-patient biomarker "
+        "(% of off); median difference = learned − clinical (negative: the learned controller "
+        f"suppresses more). Learned inside every budget on {li['passed']} of {li['runs']} "
+        f"seeds; at least as good as the comparator on {ag['yes']} of {ag['compared']} seeds "
+        "with one.</small></p><table><tr><th>seed</th><th>learned in budget</th>"
+        "<th>best clinical in budget</th><th>learned biomarker %</th><th>clinical biomarker %</th>"
+        "<th>learned TEED %</th><th>clinical TEED %</th><th>median diff.</th><th>W</th>"
+        "<th>p</th><th>n</th><th>at least as good</th></tr>" + "".join(rows) + "</table>"
+    )
+
+
 _CSS = """
 body { font-family: system-ui, sans-serif; margin: 2em; color: #222; max-width: 84em; }
 table { border-collapse: collapse; margin: 0.5em 0 1.5em; }
@@ -196,6 +433,14 @@ def render_html(data: dict[str, Any]) -> str:
         )
         if g["controllers"]:
             parts.append(f"<table>{_header(cols, [])}{_rows(g['controllers'], cols, [])}</table>")
+            png = figure_png(g)
+            if png is not None:
+                src = "data:image/png;base64," + base64.b64encode(png).decode()
+                parts.append(
+                    f"<img src='{src}' style='max-width:100%' "
+                    "alt='suppression against energy per seed, and each budget per seed'>"
+                )
+            parts.append(_paired_html(g.get("paired")))
         else:
             parts.append("<p>no results yet</p>")
     if agg["effects"]:

@@ -333,10 +333,16 @@ class PavlidesModel(PatientModel):
             self._band, self.lfp_rate_hz, smoothing_s=self.symptom_smoothing_s
         )
         self._symptom_bp.power = self._bp_off.copy()  # start from the untreated level
-        # a short unstimulated burn-in with this episode's noise (also settles the filter)
+        # A short unstimulated burn-in with this episode's noise. It also settles every
+        # band-power filter (symptom, truth and the device's own), so the first period's
+        # biomarker is the untreated level, not a filter rising from zero: a device senses
+        # continuously before an episode starts.
         keep = np.ones(self.n_patients)
         for _ in range(int(round(self.reset_burn_in_s / self.dt_s))):
-            self._symptom_bp(self._period(keep) - self._s_bar[:, None])
+            lfp = self._period(keep) - self._s_bar[:, None]
+            self._symptom_bp(lfp)
+            self._truth_feature(lfp)
+            self._sensed_feature(lfp)
         self._last_masking = np.zeros(self.n_patients)
         self._last_rate = self._s_bar.copy()
 

@@ -25,7 +25,13 @@ from neuromod.learn import (
     ppo_lag,
     train,
 )
-from neuromod.learn.lagrangian import CostWindow, cost_offsets, episode_costs, priced_advantage
+from neuromod.learn.lagrangian import (
+    CostWindow,
+    cost_offsets,
+    episode_costs,
+    make_accountant,
+    priced_advantage,
+)
 from neuromod.learn.networks import Actor, Critics
 from neuromod.learn.rollout import Batch as RolloutBatch
 from neuromod.learn.td3_lag import (
@@ -436,3 +442,25 @@ def test_resume_with_pid_a_fractional_ratio_a_cost_window_and_evaluations_is_exa
         return [{k: v for k, v in m.items() if k != "steps_per_s"} for m in ms]
 
     assert strip(straight.metrics) == strip(resumed.metrics)
+
+
+@pytest.mark.parametrize("cls", [PPOLagConfig, TD3LagConfig])
+def test_a_budget_margin_aims_the_price_inside_the_budget(cls):
+    """With margin m the multiplier rises on a cost between d (1 - m) and d, where without
+    it the cost is within budget and lambda falls; the critics centre on the same target."""
+    budgets = {"energy": 0.35, "side_effect": 0.1}
+    plain = cls(budgets=budgets, accountant="dual_ascent", cost_centering="budget")
+    aimed = replace(plain, budget_margin=0.2)
+    scale = np.array([0.35, 0.1])
+    np.testing.assert_allclose(cost_offsets(plain, budgets, scale, None), [1.0, 1.0])
+    np.testing.assert_allclose(cost_offsets(aimed, budgets, scale, None), [0.8, 0.8])
+    cost = np.array([0.9, 0.9])  # 90 % of each budget, in budget units
+    lam = {}
+    for name, cfg in (("plain", plain), ("aimed", aimed)):
+        acc = make_accountant(cfg, budgets)
+        acc.update(cost)
+        lam[name] = acc.lambdas
+    assert np.all(lam["plain"] == 0.0) and np.all(lam["aimed"] > 0.0), lam
+    for bad in (-0.1, 1.0, float("nan"), True):
+        with pytest.raises(ConfigError, match="budget_margin"):
+            cls(budget_margin=bad)

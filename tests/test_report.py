@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neuromod.report import FAIL, NO_DATA, PASS, build_report, load_run
+from neuromod.report import FAIL, NO_DATA, PASS, UNCERTAIN, build_report, load_run
+from neuromod.runner import _add_budgets, mean_ci95
 from neuromod.telemetry import RunRecorder
 from safety import StimulationLimits
 from safety.shield import Shield
@@ -35,9 +36,7 @@ over_suppression = 0.05
 
 
 def _ci(x: list[float]) -> dict:
-    a = np.asarray(x, dtype=float)
-    half = 1.96 * a.std(ddof=1) / np.sqrt(a.size) if a.size > 1 else 0.0
-    return {"mean": float(a.mean()), "ci95": [float(a.mean() - half), float(a.mean() + half)]}
+    return mean_ci95(x)  # the runner's statistics
 
 
 def make_run(run_dir: Path, n_patients: int = 3, steps: int = 250, seed: int = 7) -> Path:
@@ -128,7 +127,7 @@ def make_run(run_dir: Path, n_patients: int = 3, steps: int = 250, seed: int = 7
     controllers = {}
     for c, rows in per.items():
         entry = {k: _ci(v) for k, v in rows.items()}
-        entry["budgets_met"] = {k: entry[k]["mean"] <= b for k, b in BUDGETS.items()}
+        _add_budgets(entry, BUDGETS)
         entry["n_patients"] = n_patients
         if c == "ppo_lag":
             entry["lambda_trajectory"] = [[u, {"energy": 0.05 * u}] for u in range(5)]
@@ -215,14 +214,42 @@ def test_report_lists_every_limit_and_passes_a_clean_run(run, built):
 def test_budget_checks_follow_the_summary(run):
     ev = load_run(run)
     summary = json.loads((run / "summary.json").read_text())
+    word = {"pass": PASS, "uncertain": UNCERTAIN, "fail": FAIL}
     for name, c in ev.controllers.items():
-        met = summary["controllers"][name]["budgets_met"]
-        assert {b.name: b.status for b in c.budgets} == {
-            k: PASS if v else FAIL for k, v in met.items()
-        }
+        verdicts = summary["controllers"][name]["budget_verdicts"]
+        assert {b.name: b.status for b in c.budgets} == {k: word[v] for k, v in verdicts.items()}
     assert {b.name: b.status for b in ev.controllers["cdbs"].budgets}["energy"] == FAIL
     assert {b.name: b.status for b in ev.controllers["off"].budgets}["energy"] == PASS
     assert ev.budgets_pass == FAIL
+
+
+def test_a_mean_inside_with_its_bound_outside_is_uncertain_not_pass():
+    """The issue's case: energy 0.341 [0.313, 0.370] against 0.35 must not read PASS."""
+    values = [0.30, 0.33, 0.34, 0.36, 0.38]  # mean 0.342, one-sided upper bound 0.371
+    entry = {"energy": mean_ci95(values), "side_effect": mean_ci95([0.0, 0.01, 0.0, 0.0, 0.0])}
+    _add_budgets(entry, {"energy": 0.35, "side_effect": 0.1})
+    assert entry["energy"]["mean"] < 0.35 < entry["energy"]["ucb95"] < entry["energy"]["ci95"][1]
+    assert entry["budget_verdicts"] == {"energy": "uncertain", "side_effect": "pass"}
+    assert entry["budgets_met"] == {"energy": False, "side_effect": True}
+    assert not entry["budgets_pass"]
+    _add_budgets(entry, {"energy": 0.33, "side_effect": 0.1})
+    assert entry["budget_verdicts"]["energy"] == "fail"
+    _add_budgets(entry, {"energy": 0.375, "side_effect": 0.1})
+    assert entry["budget_verdicts"]["energy"] == "pass"
+
+
+def test_the_headline_names_who_passes_and_who_fails(run, built):
+    ev = load_run(run)
+    standing = ev.budget_standing()
+    assert "off" in standing[PASS] and "cdbs" in standing[FAIL]
+    html, md = built[0], built[1]
+    head = html[html.index('class="verdicts"') : html.index("<h2>1. Hard limits</h2>")]
+    for status, names in standing.items():
+        if names:
+            assert f">{status}</span> {', '.join(names)}" in head, (status, names, head)
+    assert "one-sided 95 % upper bound" in head
+    row = next(line for line in md.splitlines() if line.startswith("| Budgets"))
+    assert f"**{FAIL}**: {', '.join(standing[FAIL])}" in row
 
 
 def test_html_is_self_contained_with_embedded_figures_and_the_scenario(built):

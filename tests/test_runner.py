@@ -158,7 +158,9 @@ def test_mean_ci95_is_the_student_t_interval():
     # mean 2.5, s = 1.2910, t(0.975, 3) = 3.1824: half width 2.0543
     assert m["mean"] == 2.5 and m["n"] == 4
     assert m["ci95"] == pytest.approx([2.5 - 2.05431, 2.5 + 2.05431], abs=1e-4)
-    assert mean_ci95([7.0]) == {"mean": 7.0, "ci95": [7.0, 7.0], "n": 1}
+    # one-sided bound: t(0.95, 3) = 2.3534, s / sqrt(n) = 0.6455
+    assert m["ucb95"] == pytest.approx(2.5 + 2.3534 * 0.64550, abs=1e-4)
+    assert mean_ci95([7.0]) == {"mean": 7.0, "ci95": [7.0, 7.0], "ucb95": 7.0, "n": 1}
 
 
 class _StopAfter:

@@ -147,6 +147,12 @@ class LearnerConfig:
     lambda_warmup: int = 0
     """Updates whose costs are recorded before the multipliers move (they stay at
     ``lambda_init``)."""
+    budget_margin: float = 0.0
+    """The price aims this fraction inside every budget: the multipliers (and the cost
+    critics' centring) target d (1 - margin) rather than d. A budget is judged on the upper
+    confidence bound across held-out patients, and the deterministic policy evaluated on new
+    patients does not spend exactly what the exploring policy did in training, so a policy
+    priced to sit *at* its budget passes on about half of the seeds; in [0, 1)."""
     cost_window: int = 0
     """``cost_mode="per_episode"`` only: J_c for the multipliers is the mean over this many
     most recent finished episodes (carried across updates, as OmniSafe's 10-episode logger
@@ -408,6 +414,9 @@ class TD3LagConfig:
     (docs/learner.md measures it). None: unclipped."""
     lambda_warmup: int = 0
     """Epochs whose costs are recorded before the multipliers move."""
+    budget_margin: float = 0.0
+    """The price aims this fraction inside every budget (as ``LearnerConfig.budget_margin``):
+    the multipliers and the cost centring target d (1 - margin); in [0, 1)."""
     cost_window: int = 0
     """``cost_mode="per_episode"`` only: J_c is the mean over this many most recent episodes
     that were priced (carried across epochs, as OmniSafe's 10-episode window); 0: the
@@ -585,6 +594,9 @@ def _check_price(cfg: Any) -> None:
     if cfg.lambda_error_clip is not None:
         _positive(cfg, "lambda_error_clip")
     _nonneg_int(cfg, "lambda_warmup", "cost_window", "eval_every")
+    m = cfg.budget_margin
+    if isinstance(m, bool) or not isinstance(m, int | float) or not (0.0 <= m < 1.0):
+        _fail("budget_margin", m, "a number in [0, 1)")
     _positive_int(cfg, "eval_episodes")
     _one_of(cfg, "cost_centering", ("auto", "none", "budget"))
     if cfg.cost_window and cfg.cost_mode != "per_episode":

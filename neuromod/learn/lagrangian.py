@@ -71,7 +71,8 @@ def cost_scales(cfg: LearnerConfig, budgets: dict[str, float]) -> np.ndarray:
 def make_accountant(cfg: LearnerConfig, budgets: dict[str, float]) -> Accountant:
     """The safety accountant, in the learner's cost units (see the module docstring)."""
     scale = cost_scales(cfg, budgets)
-    scaled = {n: d / s for (n, d), s in zip(budgets.items(), scale, strict=True)}
+    aim = 1.0 - float(cfg.budget_margin)
+    scaled = {n: aim * d / s for (n, d), s in zip(budgets.items(), scale, strict=True)}
     return Accountant(
         scaled,
         method=cfg.accountant,
@@ -115,7 +116,7 @@ def cost_offsets(
 ) -> np.ndarray:
     """b per constrained channel, in the learner's cost units (see the module docstring): what
     the cost critics' per-step cost is centred by; zeros when ``cost_centering`` is "none"."""
-    d = np.array(list(budgets.values()), dtype=np.float64) / scale
+    d = (1.0 - float(cfg.budget_margin)) * np.array(list(budgets.values()), np.float64) / scale
     if centering(cfg) == "none":
         return np.zeros_like(d)
     if cfg.cost_mode == "per_step":

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from neuromod.report.evidence import FAIL, NO_DATA, PASS, RunEvidence, load_run
+from neuromod.report.evidence import FAIL, NO_DATA, PASS, UNCERTAIN, RunEvidence, load_run
 from neuromod.report.html import write_reports
 
-__all__ = ["FAIL", "NO_DATA", "PASS", "RunEvidence", "build_report", "load_run"]
+__all__ = ["FAIL", "NO_DATA", "PASS", "UNCERTAIN", "RunEvidence", "build_report", "load_run"]
 
 
 def build_report(run_dir: str | Path) -> tuple[Path, Path]:

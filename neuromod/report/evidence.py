@@ -30,19 +30,26 @@ from neuromod.telemetry import MCAP_NAME, STEP_TOPIC, is_complete, read_mcap
 from safety.audit import count_violations
 from safety.limits import LimitsError, StimulationLimits
 
-PASS, FAIL, NO_DATA = "PASS", "FAIL", "NO DATA"
+PASS, FAIL, NO_DATA, UNCERTAIN = "PASS", "FAIL", "NO DATA", "UNCERTAIN"
 
 METRICS: tuple[tuple[str, str], ...] = (
     ("biomarker_pct_of_off", "biomarker (% of off)"),
     ("teed_pct_of_cdbs", "TEED (% of cDBS)"),
     ("stimulation_time_pct", "stimulation time (%)"),
     ("time_in_window_pct", "time in window (%)"),
-    ("hard_limit_violations", "hard-limit violations"),
-    ("shield_interventions", "shield interventions"),
+    ("hard_limit_violations", "hard-limit violations (count)"),
+    ("shield_interventions_pct", "shield interventions (% of periods)"),
     ("shield_mean_distance_ma", "shield mean distance (mA)"),
-    ("side_effect_rate", "side-effect rate"),
 )
-"""Cohort-table columns in order (cost channels follow), with their headings."""
+"""Cohort-table columns in order (cost channels without a budget follow), with headings."""
+
+PERCENT_CHANNELS: dict[str, str] = {
+    "energy": "% of cDBS",
+    "side_effect": "% of periods",
+    "over_suppression": "% of periods",
+}
+"""Cost channels that are per-step fractions, and the unit the report shows them in (x 100):
+energy is TEED relative to the model's reference continuous DBS, the others indicators."""
 
 AUDIT_LIMITS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("amplitude window", ("amplitude_min", "amplitude_max")),
@@ -63,12 +70,16 @@ class Metric:
     mean: float | None
     lo: float | None = None
     hi: float | None = None
+    ucb: float | None = None
+    """The one-sided 95 % upper bound budgets are judged on."""
 
     @classmethod
     def parse(cls, value: Any) -> Metric | None:
         if isinstance(value, dict) and "mean" in value:
             ci = value.get("ci95") or [None, None]
-            return cls(_float(value["mean"]), _float(ci[0]), _float(ci[1]))
+            return cls(
+                _float(value["mean"]), _float(ci[0]), _float(ci[1]), _float(value.get("ucb95"))
+            )
         if isinstance(value, int | float) and not isinstance(value, bool):
             return cls(_float(value))
         return None
@@ -107,6 +118,8 @@ class ControllerEvidence:
     metrics: dict[str, Metric] = field(default_factory=dict)
     n_patients: int | None = None
     budgets_met: dict[str, bool] = field(default_factory=dict)
+    budget_verdicts: dict[str, str] = field(default_factory=dict)
+    """channel -> the runner's ``pass``, ``uncertain`` or ``fail``."""
     lambda_trajectory: list[tuple[int, dict[str, float]]] = field(default_factory=list)
     in_summary: bool = False
     steps_logged: int = 0
@@ -158,12 +171,24 @@ class RunEvidence:
     def budgets_pass(self) -> str:
         return _combine([b.status for c in self.controllers.values() for b in c.budgets])
 
+    def budget_standing(self) -> dict[str, list[str]]:
+        """Controllers by their budget verdict over every channel: ``PASS`` (every upper
+        bound within), ``UNCERTAIN`` (no mean over, some bound over), ``FAIL`` (some mean
+        over), ``NO DATA``; each list in evaluation order. The headline names them."""
+        out: dict[str, list[str]] = {PASS: [], UNCERTAIN: [], FAIL: [], NO_DATA: []}
+        for c in self.controllers.values():
+            if c.budgets and c.in_summary:
+                out[_combine([b.status for b in c.budgets])].append(c.name)
+        return out
+
 
 def _combine(statuses: list[str]) -> str:
     if FAIL in statuses:
         return FAIL
     if statuses and all(s == PASS for s in statuses):
         return PASS
+    if UNCERTAIN in statuses and all(s in (PASS, UNCERTAIN) for s in statuses):
+        return UNCERTAIN
     return NO_DATA
 
 
@@ -437,6 +462,9 @@ def load_run(run_dir: str | Path) -> RunEvidence:
                     ev.metrics[key] = metric
             ev.n_patients = raw.get("n_patients")
             ev.budgets_met = {str(k): bool(v) for k, v in (raw.get("budgets_met") or {}).items()}
+            ev.budget_verdicts = {
+                str(k): str(v) for k, v in (raw.get("budget_verdicts") or {}).items()
+            }
             ev.lambda_trajectory = [
                 (int(u), {str(k): float(v) for k, v in lam.items()})
                 for u, lam in raw.get("lambda_trajectory") or []
@@ -500,18 +528,37 @@ def _hard_limit_check(ev: ControllerEvidence, mcap_present: bool) -> Check:
     return Check(ev.name, _combine(statuses), "; ".join(parts))
 
 
+_VERDICT = {"pass": PASS, "uncertain": UNCERTAIN, "fail": FAIL}
+
+
 def _budget_checks(ev: ControllerEvidence, budgets: dict[str, float]) -> list[Check]:
+    """Each budgeted channel: PASS when the one-sided 95 % upper bound across patients is
+    within the budget, UNCERTAIN when only the mean is, FAIL when the mean is over. The
+    runner's verdict where it gave one; else judged here on the same rule (and said so)."""
     out = []
     for channel, budget in budgets.items():
         m = ev.metrics.get(channel)
-        value = "" if m is None or m.mean is None else f"{m.mean:.4g}"
+        k = 100.0 if channel in PERCENT_CHANNELS else 1.0
+        u = " %" if k != 1.0 else ""
+        value = "" if m is None or m.mean is None else f"{k * m.mean:.4g}{u}"
         if m is not None and m.lo is not None and m.hi is not None:
-            value += f" [{m.lo:.4g}, {m.hi:.4g}]"
-        if channel in ev.budgets_met:
-            status = PASS if ev.budgets_met[channel] else FAIL
+            value += f" [{k * m.lo:.4g}, {k * m.hi:.4g}]"
+        if m is not None and m.ucb is not None:
+            value += f", upper bound {k * m.ucb:.4g}{u}"
+        if channel in ev.budget_verdicts and ev.budget_verdicts[channel] in _VERDICT:
+            status = _VERDICT[ev.budget_verdicts[channel]]
         elif m is not None and m.mean is not None:
-            status = PASS if m.mean <= budget else FAIL
-            value += " (judged here: mean <= budget)"
+            bound = m.ucb if m.ucb is not None else m.hi
+            if m.mean > budget:
+                status = FAIL
+            elif bound is not None and bound <= budget:
+                status = PASS
+            else:
+                status = UNCERTAIN
+            value += " (judged here on the upper bound)"
+        elif channel in ev.budgets_met:  # an older summary: the runner's mean-only verdict
+            status = PASS if ev.budgets_met[channel] else FAIL
+            value += " (the runner's verdict on the mean)"
         else:
             status, value = NO_DATA, "no value recorded"
         out.append(Check(channel, status, value))

@@ -21,6 +21,8 @@ from neuromod.report.evidence import (
     METRICS,
     NO_DATA,
     PASS,
+    PERCENT_CHANNELS,
+    UNCERTAIN,
     Metric,
     RunEvidence,
 )
@@ -54,6 +56,23 @@ def fmt_metric(m: Metric | None) -> str:
     if m.lo is None or m.hi is None:
         return fmt(m.mean)
     return f"{fmt(m.mean)} [{fmt(m.lo)}, {fmt(m.hi)}]"
+
+
+def scaled(m: Metric | None, k: float) -> Metric | None:
+    """The metric in another unit (``k`` times its values)."""
+    if m is None or k == 1.0:
+        return m
+
+    def mul(v: float | None) -> float | None:
+        return None if v is None else k * v
+
+    return Metric(mul(m.mean), mul(m.lo), mul(m.hi), mul(m.ucb))
+
+
+def channel_unit(channel: str) -> tuple[float, str]:
+    """(scale, unit) the report shows a cost channel in: fractions as %, others as stored."""
+    unit = PERCENT_CHANNELS.get(channel)
+    return (100.0, unit) if unit else (1.0, "")
 
 
 def _split(m: Metric | None) -> tuple[str, str]:
@@ -102,13 +121,15 @@ def context(ev: RunEvidence, images: dict[str, str], when: str) -> dict[str, Any
             continue
         if ch not in headings and any(ch in c.metrics for c in ctrl):
             metric_keys.append(ch)
-            headings[ch] = f"cost: {ch}"
+            unit = channel_unit(ch)[1]
+            headings[ch] = f"cost: {ch}" + (f" ({unit})" if unit else "")
+    scale = {k: channel_unit(k)[0] if k in ev.cost_names else 1.0 for k in metric_keys}
     cohort = [
         {
             "name": c.name,
             "n_patients": fmt(c.n_patients),
-            "cells": [fmt_metric(c.metrics.get(k)) for k in metric_keys],
-            "split": [_split(c.metrics.get(k)) for k in metric_keys],
+            "cells": [fmt_metric(scaled(c.metrics.get(k), scale[k])) for k in metric_keys],
+            "split": [_split(scaled(c.metrics.get(k), scale[k])) for k in metric_keys],
         }
         for c in ctrl
         if c.in_summary
@@ -151,6 +172,12 @@ def context(ev: RunEvidence, images: dict[str, str], when: str) -> dict[str, Any
     ]
     budget_channels = list(ev.budget_values)
     budgets = [{"name": c.name, "cells": c.budgets} for c in ctrl if c.budgets and c.in_summary]
+    budget_heads = []
+    for ch in budget_channels:
+        k, unit = channel_unit(ch)
+        budget_heads.append(
+            f"{ch} ≤ {fmt(k * ev.budget_values[ch])}" + (f" {unit}" if unit else "")
+        )
     return {
         "ev": ev,
         "title": f"Safety report: {ev.scenario or ev.run_dir.name}",
@@ -161,12 +188,14 @@ def context(ev: RunEvidence, images: dict[str, str], when: str) -> dict[str, Any
         "notes": ev.notes,
         "hard_verdict": ev.hard_limits_pass,
         "budget_verdict": ev.budgets_pass,
+        "budget_standing": [(k, v) for k, v in ev.budget_standing().items() if v],
         "limit_rows": ev.limit_rows,
         "hard_rows": [c.hard_limits for c in ctrl if c.hard_limits is not None],
         "audit_labels": [label for label, _ in AUDIT_LIMITS],
         "audit_rows": audit_rows,
         "budget_channels": budget_channels,
         "budget_values": [fmt(ev.budget_values[ch]) for ch in budget_channels],
+        "budget_heads": budget_heads,
         "budgets": budgets,
         "metric_headings": [headings[k] for k in metric_keys],
         "cohort": cohort,
@@ -176,6 +205,7 @@ def context(ev: RunEvidence, images: dict[str, str], when: str) -> dict[str, Any
         "PASS": PASS,
         "FAIL": FAIL,
         "NO_DATA": NO_DATA,
+        "UNCERTAIN": UNCERTAIN,
     }
 
 

@@ -1,0 +1,185 @@
+"""Neuromodulation results over seeds: a shipped scenario's full run on several seeds, kept as
+``benchmarks/results/<scenario>_seeds.json`` with every seed's ``summary.json``.
+
+    python benchmarks/seeds.py quickstart parkinson_beta kuramoto_dbsgym --seeds 0-4
+
+Each scenario is swept by :func:`neuromod.sweep.sweep` on the local process pool (one
+single-threaded run per core) into ``benchmarks/results/runs/<scenario>_seeds/`` (ignored by
+git; the same command resumes, skipping finished seeds). A seed draws everything anew: the
+training patients, the held-out patients (seed + 1,000,000), the learner's initialisation and
+exploration. ``--set PATH=VALUE`` changes the scenario as ``neuromod sweep --set`` does
+(one value each; the changed scenario is recorded in the result).
+
+``<scenario>_seeds.json``:
+
+- ``seeds``: one entry per seed, the run's ``summary.json`` as written (schema in
+  ``docs/outputs.md``), in seed order;
+- ``across_seeds``: per controller, each metric's per-seed cohort mean summarised across the
+  seeds (mean and Student-t 95 % interval; ``budgets_pass``: seeds inside every budget on the
+  upper bound), as ``sweep.json``'s aggregate;
+- ``paired``: per seed, the learned controller against the best clinical controller inside
+  every budget, Wilcoxon signed-rank over the held-out patients
+  (:func:`neuromod.sweep_report.paired_comparison`);
+- ``machine``, ``date``, ``commit``, ``settings``, ``wall_s``.
+
+Beside it, ``<scenario>_seeds_curves.json``: every seed's learning curve, one row per update
+(env steps, mean episode return, each channel's constrained cost and multiplier), read from
+the run's ``training/metrics.jsonl``; and ``docs/figures/<scenario>_seeds_curves.png``.
+
+Prints one JSON object on its last line: per scenario, the seeds inside every budget and the
+seeds where the learned controller suppresses at least as much as the best in-budget clinical
+controller.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from benchmarks._common import machine, today  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+FIGURES = ROOT / "docs" / "figures"
+
+
+def commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def curves(run_dir: Path) -> list[dict[str, Any]]:
+    """The learner's per-update record: return, constrained cost and lambda per channel."""
+    path = run_dir / "training" / "metrics.jsonl"
+    rows = []
+    if not path.exists():
+        return rows
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        m = json.loads(line)
+        rows.append(
+            {
+                "update": m.get("update"),
+                "env_steps": m.get("env_steps"),
+                "episode_return": m.get("episode_return"),
+                "constraint_cost": m.get("constraint_cost"),
+                "budget": m.get("budget"),
+                "lambda": m.get("lambda"),
+            }
+        )
+    return rows
+
+
+def plot_curves(name: str, per_seed: dict[int, list[dict[str, Any]]], path: Path) -> None:
+    """Return, each constrained cost against its budget, and each lambda, one line per seed."""
+    from neuromod.report import plots
+
+    channels = sorted({c for rows in per_seed.values() for r in rows for c in r["lambda"] or {}})
+    fig = plots._new_figure(3.2 * (1 + 2 * len(channels)) / 1.6, 3.0)
+    axes = fig.subplots(1, 1 + 2 * len(channels))
+    for seed, rows in sorted(per_seed.items()):
+        x = [r["env_steps"] for r in rows]
+        axes[0].plot(x, [r["episode_return"] for r in rows], lw=1, label=f"seed {seed}")
+        for j, c in enumerate(channels):
+            axes[1 + j].plot(x, [(r["constraint_cost"] or {}).get(c) for r in rows], lw=1)
+            axes[1 + len(channels) + j].plot(x, [(r["lambda"] or {}).get(c) for r in rows], lw=1)
+    axes[0].set_title("episode return")
+    axes[0].legend()
+    first = next(iter(per_seed.values()))
+    for j, c in enumerate(channels):
+        b = next((r["budget"][c] for r in first if r.get("budget")), None)
+        if b is not None:
+            axes[1 + j].axhline(b, color="#c62828", ls="--", lw=1)
+        axes[1 + j].set_title(f"cost: {c} (budget dashed)")
+        axes[1 + len(channels) + j].set_title(f"lambda: {c}")
+    for ax in axes:
+        ax.set_xlabel("env steps")
+    fig.suptitle(f"{name}: training over seeds")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(plots.png_bytes(fig))
+
+
+def run_scenario(name: str, seeds: list[int], settings: list[str], workers: int | None) -> dict:
+    from neuromod.scenario import find_scenario, load_scenario
+    from neuromod.sweep import sweep
+    from neuromod.sweep_report import _paired_of, _stats_of
+
+    src = find_scenario(name)
+    s = load_scenario(src)
+    out = RESULTS / "runs" / f"{s.name}_seeds"
+    t0 = time.perf_counter()
+    result = sweep(
+        s, seeds, [f"{p}" for p in settings], out, workers=workers, source=str(src), report=True
+    )
+    wall = time.perf_counter() - t0
+    data = result.data
+    summaries, per_seed = [], {}
+    for r in sorted(data["runs"], key=lambda r: r["seed"]):
+        f = out / r["name"] / "summary.json"
+        if r["status"] != "complete" or not f.exists():
+            continue
+        summaries.append(json.loads(f.read_text()))
+        per_seed[r["seed"]] = curves(out / r["name"])
+    paired = _paired_of(summaries)
+    doc = {
+        "scenario": s.name,
+        "source": str(src.relative_to(ROOT)) if src.is_relative_to(ROOT) else str(src),
+        "settings": settings,
+        "machine": machine(),
+        "date": today(),
+        "commit": commit(),
+        "wall_s": round(wall, 1),
+        "failed": result.failed,
+        "across_seeds": _stats_of(summaries),
+        "paired": paired,
+        "seeds": summaries,
+    }
+    (RESULTS / f"{s.name}_seeds.json").write_text(json.dumps(doc, indent=1) + "\n")
+    (RESULTS / f"{s.name}_seeds_curves.json").write_text(
+        json.dumps({"scenario": s.name, "seeds": per_seed}, indent=1) + "\n"
+    )
+    if any(per_seed.values()):
+        plot_curves(
+            s.name, {k: v for k, v in per_seed.items() if v}, FIGURES / f"{s.name}_seeds_curves.png"
+        )
+    return {
+        "seeds": [x["seed"] for x in summaries],
+        "failed": result.failed,
+        "learned_in_budget": paired["learned_in_budget"] if paired else None,
+        "at_least_as_good": paired["at_least_as_good"] if paired else None,
+        "wall_s": round(wall, 1),
+    }
+
+
+def main() -> None:
+    from neuromod.sweep import parse_seeds
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("scenarios", nargs="+")
+    ap.add_argument("--seeds", default="0-4")
+    ap.add_argument("--set", dest="settings", action="append", default=[])
+    ap.add_argument("--workers", type=int, default=None)
+    args = ap.parse_args()
+    out = {"machine": machine(), "date": today()}
+    for name in args.scenarios:
+        out[name] = run_scenario(name, parse_seeds(args.seeds), args.settings, args.workers)
+        print(name, out[name], flush=True)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
