@@ -134,6 +134,8 @@ def env_kwargs(s: Scenario, role: str) -> dict[str, Any]:
         ),
         "model_overrides": dict(s.patients.overrides),
     }
+    if s.patients.scale:
+        kw["model_overrides"]["param_scale"] = dict(s.patients.scale)
     if s.patients.dt_s is not None:
         kw["dt_s"] = s.patients.dt_s
     return kw
@@ -235,6 +237,11 @@ class _Acc:
     fallbacks: np.ndarray = field(init=False)
     violations: np.ndarray = field(init=False)
     reward: np.ndarray = field(init=False)
+    amplitude: np.ndarray = field(init=False)
+    """Sum over periods of the applied amplitude, summed over channels (mA)."""
+    offline_beta: np.ndarray = field(init=False)
+    """Sum over episodes of the model's offline beta measure of the episode (where it has one:
+    DBS-Gym's evaluation measure for the Kuramoto model)."""
     violation_kinds: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -251,6 +258,8 @@ class _Acc:
             "fallbacks",
             "violations",
             "reward",
+            "amplitude",
+            "offline_beta",
         ):
             setattr(self, name, z.copy())
         self.costs = np.zeros((self.n, self.k))
@@ -333,6 +342,7 @@ class NeuromodEvaluator:
             np.full(self.limits.n_channels, cd), self.limits.lower_ma, self.limits.upper_ma
         )
         self.teed_cdbs = float(self.limits.teed_uj_per_s(ref))
+        self.amplitude_cdbs = float(np.sum(ref)) if np.sum(ref) > 0 else 1.0
         self.stim_on_ma = STIM_ON_FRACTION * float(np.max(ref))
         self.off: Evaluation | None = None
         self.off_episode_bm: np.ndarray | None = None  # (episodes, n)
@@ -350,6 +360,7 @@ class NeuromodEvaluator:
         key = f"eval:{label}"
         self.progress.start(key, f"evaluate {label}", episodes * steps * n, "patient-steps")
         ep_bm = np.zeros((episodes, n))
+        offline = getattr(self.loop.patients, "offline_beta", None)
         reference = label == REFERENCE and self.off is None
         trace: list[np.ndarray] = []  # the reference's true biomarker, every period
         for ep in range(episodes):
@@ -360,6 +371,7 @@ class NeuromodEvaluator:
             logged = [
                 p for p in range(min(s.outputs.log_patients, n)) if ep < s.outputs.log_episodes
             ]
+            lfp: list[np.ndarray] = []  # the episode's clean LFP, for the offline measure
             for t in range(steps):
                 proposed = np.asarray(ctrl.act(obs), dtype=float).reshape(n, -1)
                 obs, reward, _, truncated, info = self.env.step(proposed)
@@ -376,6 +388,9 @@ class NeuromodEvaluator:
                 acc.stim_on += np.any(applied > self.stim_on_ma, axis=1)
                 acc.costs += np.asarray(info["cost"], float)
                 acc.reward += np.asarray(reward, float)
+                acc.amplitude += applied.sum(axis=1)
+                if offline is not None:
+                    lfp.append(np.asarray(self.loop.patients.truth.lfp, float).copy())
                 iv = np.asarray(sh["intervened"], bool)
                 acc.interventions += iv
                 d = np.asarray(sh["distance_ma"], float)
@@ -409,6 +424,8 @@ class NeuromodEvaluator:
                             lambdas=lambdas,
                         )
                 self.progress.advance(key, n)
+            if offline is not None and lfp:
+                acc.offline_beta += offline(np.concatenate(lfp, axis=1))
             one = acc.minus(before)
             ep_bm[ep] = one.biomarker / one.steps
             for p in range(n):
@@ -455,6 +472,11 @@ class NeuromodEvaluator:
             m["symptom_pct_of_off"] = mean_ci95(_pct(a.symptom, off.symptom))
         m["biomarker_pct_of_calibration"] = mean_ci95(100.0 * a.biomarker_norm / st)
         m["teed_pct_of_cdbs"] = mean_ci95(100.0 * a.teed / st / self.teed_cdbs)
+        # DBS-Gym's energy: the summed |amplitude|, linear in the amplitude where TEED is
+        # quadratic, as % of constant cDBS at its amplitude on every channel.
+        m["amplitude_pct_of_cdbs"] = mean_ci95(100.0 * a.amplitude / st / self.amplitude_cdbs)
+        if off is not None and np.any(off.offline_beta > 0):
+            m["offline_beta_pct_of_off"] = mean_ci95(_pct(a.offline_beta, off.offline_beta))
         m["stimulation_time_pct"] = mean_ci95(100.0 * a.stim_on / st)
         m["time_in_window_pct"] = mean_ci95(100.0 * a.in_window / st)
         for j, c in enumerate(self.cost_names):
@@ -487,6 +509,7 @@ class NeuromodEvaluator:
             if off is not None
             else None,
             "teed_pct_of_cdbs": (100.0 * a.teed / st / self.teed_cdbs).tolist(),
+            "amplitude_pct_of_cdbs": (100.0 * a.amplitude / st / self.amplitude_cdbs).tolist(),
             "stimulation_time_pct": (100.0 * a.stim_on / st).tolist(),
         }
         return m

@@ -25,7 +25,7 @@ import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
@@ -90,6 +90,10 @@ class Patients(_Strict):
     """Draw varied virtual patients (a cohort) instead of copies of the nominal patient."""
     overrides: dict[str, float | list[float]] = Field(default_factory=dict)
     """Patient-model parameters to set for every patient (docs/patient_models.md)."""
+    scale: dict[str, Annotated[float, Field(gt=0.0, le=1e6)]] = Field(default_factory=dict)
+    """Patient-model parameters to multiply, patient by patient, after they are drawn: a
+    population shifted away from the cohort's (e.g. ``C = 1.3``: 30 % more cortical drive),
+    for robustness checks."""
     dt_s: float | None = Field(None, gt=0.0, le=1.0)
     """Control period, s (None: the model's, 20 ms for most)."""
 
@@ -563,12 +567,18 @@ def _semantic_problems(s: Scenario, limits: Any) -> list[Problem]:
 
 
 def _overrides_problems(s: Scenario) -> list[Problem]:
-    if not s.patients.overrides:
+    if not s.patients.overrides and not s.patients.scale:
         return []
     import patient_models
 
     try:
-        patient_models.make(s.patients.model, n_patients=1, seed=0, **s.patients.overrides)
+        patient_models.make(
+            s.patients.model,
+            n_patients=1,
+            seed=0,
+            param_scale=dict(s.patients.scale) or None,
+            **s.patients.overrides,
+        )
     except ValueError as e:
         msg = str(e)
         m = re.match(r"unknown parameter\(s\) for '\w+': \[(.*)\]; known: \[(.*)\]", msg)
@@ -576,7 +586,10 @@ def _overrides_problems(s: Scenario) -> list[Problem]:
             names = [x.strip(" '") for x in m.group(1).split(",")]
             known = ", ".join(x.strip(" '") for x in m.group(2).split(","))
             return [
-                Problem(f"patients.overrides.{n}", f"unknown parameter (allowed: {known})")
+                Problem(
+                    f"patients.{'scale' if n in s.patients.scale else 'overrides'}.{n}",
+                    f"unknown parameter (allowed: {known})",
+                )
                 for n in names
             ]
         return [Problem("patients.overrides", msg)]

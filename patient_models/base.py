@@ -20,6 +20,7 @@ To add a model, subclass :class:`PatientModel` and implement the four hooks
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
 
@@ -112,6 +113,7 @@ class PatientModel:
         sensor: Sensor | None = None,
         variability: bool = False,
         patient_ids: list[int] | np.ndarray | None = None,
+        param_scale: dict[str, float] | None = None,
         **overrides: Any,
     ) -> None:
         if patient_ids is None:
@@ -138,12 +140,19 @@ class PatientModel:
         # Patient k's generator: its parameters first, then its noise, in a fixed order.
         self._rngs = [np.random.default_rng([self.seed, int(k)]) for k in patient_ids]
         self.params: dict[str, np.ndarray] = self._draw_params(self._rngs, variability, overrides)
-        unknown = set(overrides) - set(self.params)
+        unknown = (set(overrides) | set(param_scale or {})) - set(self.params)
         if unknown:
             raise ValueError(
                 f"unknown parameter(s) for {self.name!r}: {sorted(unknown)}; "
                 f"known: {sorted(self.params)}"
             )
+        # A population shifted away from the one drawn (robustness checks): each patient's
+        # drawn (or overridden) value times the factor, so the cohort's spread is kept.
+        self.param_scale = {k: float(v) for k, v in (param_scale or {}).items()}
+        for key, factor in self.param_scale.items():
+            if not (math.isfinite(factor) and factor > 0):
+                raise ValueError(f"param_scale.{key} must be positive and finite, got {factor}")
+            self.params[key] = self.params[key] * factor
         self.side_effect_threshold_ma: np.ndarray = self.params.get(
             "side_effect_threshold_ma", np.full(self.n_patients, np.inf)
         )

@@ -171,6 +171,37 @@ def fft_band_power(
     return np.sum(p[..., sel], axis=-1)
 
 
+DBSGYM_BANDPASS_HZ = (12.0, 30.0)
+"""The band-pass DBS-Gym's evaluation applies before its spectrum (Kuzmina et al. 2025)."""
+DBSGYM_SMOOTHING_HZ = 1.0
+"""Width of the moving average over the power spectrum (our choice where DBS-Gym smooths)."""
+
+
+def dbsgym_beta_power(lfp: np.ndarray, rate_hz: float) -> np.ndarray:
+    """DBS-Gym's evaluation measure of beta over a recorded window, ``(..., samples)`` -> ``(...)``.
+
+    As its evaluation describes it: band-pass 12-30 Hz (here a 4th-order Butterworth run
+    forward and backward, zero phase: an offline measure), the one-sided FFT power spectrum
+    smoothed over ``DBSGYM_SMOOTHING_HZ``, summed over the low-beta band 12.5-21 Hz. Only
+    ratios (stimulated / off, same patient) are meaningful.
+    """
+    from scipy import signal
+
+    x = np.asarray(lfp, dtype=float)
+    x = x - x.mean(axis=-1, keepdims=True)
+    sos = signal.butter(4, DBSGYM_BANDPASS_HZ, btype="bandpass", fs=rate_hz, output="sos")
+    y = signal.sosfiltfilt(sos, x, axis=-1)
+    n = y.shape[-1]
+    p = np.abs(np.fft.rfft(y, axis=-1) / n) ** 2 * 2.0
+    fr = np.fft.rfftfreq(n, 1.0 / rate_hz)
+    width = max(1, int(round(DBSGYM_SMOOTHING_HZ / (fr[1] - fr[0]))))
+    if width > 1:
+        kernel = np.ones(width) / width
+        p = np.apply_along_axis(lambda v: np.convolve(v, kernel, mode="same"), -1, p)
+    sel = (fr >= BETA_BAND_HZ[0]) & (fr <= BETA_BAND_HZ[1])
+    return np.sum(p[..., sel], axis=-1)
+
+
 @patient_models.register
 class SpatialKuramoto(PatientModel):
     """DBS-Gym env0: 512 spatial Kuramoto oscillators with a beta locus, pulsed stimulation.
@@ -202,10 +233,20 @@ class SpatialKuramoto(PatientModel):
         *args: Any,
         substep_units: float = 0.75,
         burn_in_s: float = 3.0,
+        pulse_units: float | None = None,
+        pause_units: float | None = None,
         **kwargs: Any,
     ) -> None:
         if not (substep_units > 0 and math.isfinite(substep_units)):
             raise ValueError(f"substep_units must be positive, got {substep_units}")
+        # The pulse train: DBS-Gym's configured 0.15 + 0.75 units unless given. As DBS-Gym
+        # runs, its time grids make about three steps in four 0.10 on of 0.80 and the rest
+        # 0.15 of 0.85 (docs/patient_models.md): 0.1125 + 0.70 is that mix's mean.
+        for name, v in (("pulse_units", pulse_units), ("pause_units", pause_units)):
+            if v is not None:
+                if not (math.isfinite(v) and v > 0):
+                    raise ValueError(f"{name} must be positive and finite, got {v}")
+                setattr(self, name, float(v))
         if not (burn_in_s >= 0 and math.isfinite(burn_in_s)):
             raise ValueError(f"burn_in_s must be >= 0, got {burn_in_s}")
         self.substep_units = float(substep_units)
@@ -240,9 +281,21 @@ class SpatialKuramoto(PatientModel):
             "rec_y": 1.0,
             "rec_z": 1.0,
             "omega_seed": float(self.nominal_omega_seed),
+            "omega_per_seed": 0.0,
             "side_effect_threshold_ma": 2.2,
         }
         p = {k: np.full(n, v, dtype=float) for k, v in nominal.items()}
+        # DBS-Gym draws a new natural-frequency realization for every seed it runs; with
+        # omega_per_seed = 1 a nominal patient does too (from (seed, patient) alone, leaving
+        # the noise streams as they are), so a cohort of nominal patients is a set of DBS-Gym
+        # seeds rather than copies of one realization.
+        drawn = np.array(
+            [
+                np.random.default_rng([self.seed, int(k), 11]).integers(0, 2**31 - 1)
+                for k in self.patient_ids
+            ],
+            dtype=float,
+        )
         if variability:
             # One fixed order of draws per patient: K, locus, electrode (3), threshold, seed.
             z = np.array([g.standard_normal(6) for g in rngs])
@@ -253,7 +306,10 @@ class SpatialKuramoto(PatientModel):
                 p[f"electrode_{ax}"] = np.clip(p[f"electrode_{ax}"] + 0.5 * z[:, 2 + j], 0.0, 7.0)
             p["side_effect_threshold_ma"] = np.clip(2.2 + 0.3 * z[:, 5], 1.2, 3.5)
             p["omega_seed"] = seeds
-        return apply_overrides(p, overrides, n)
+        p = apply_overrides(p, overrides, n)
+        if "omega_seed" not in overrides:
+            p["omega_seed"] = np.where(p["omega_per_seed"] > 0, drawn, p["omega_seed"])
+        return p
 
     def _build(self) -> None:
         """Per-patient arrays derived from the parameters."""
@@ -279,6 +335,10 @@ class SpatialKuramoto(PatientModel):
 
     def band_hz(self) -> np.ndarray:
         return np.tile(np.asarray(BETA_BAND_HZ, dtype=float), (self.n_patients, 1))
+
+    def offline_beta(self, lfp: np.ndarray) -> np.ndarray:
+        """(n,): DBS-Gym's evaluation beta of an episode's clean LFP ``(n, samples)``."""
+        return dbsgym_beta_power(lfp, self.lfp_rate_hz)
 
     def _make_feature(self) -> BandPower:
         return BandPower(self.band_hz(), self.lfp_rate_hz)

@@ -223,3 +223,21 @@ def test_the_doc_example_model_runs_and_follows_the_protocol(monkeypatch):
         m.reset(seed=1)
         power[amp] = np.mean([m.step(amp) for _ in range(150)][25:])
     assert power[m.reference_amplitude_ma] < 0.5 * power[0.0]
+
+
+def test_param_scale_moves_every_patient_and_keeps_the_cohorts_spread():
+    """A shifted population for robustness checks: each patient's drawn value times the
+    factor; unknown names and non-positive factors are refused."""
+    import patient_models
+
+    base = patient_models.make("pavlides", n_patients=4, seed=3, variability=True)
+    moved = patient_models.make(
+        "pavlides", n_patients=4, seed=3, variability=True, param_scale={"C": 1.3}
+    )
+    np.testing.assert_allclose(moved.params["C"], 1.3 * base.params["C"])
+    assert np.std(base.params["C"]) > 0
+    np.testing.assert_array_equal(moved.params["Str"], base.params["Str"])
+    with pytest.raises(ValueError, match="unknown parameter"):
+        patient_models.make("pavlides", n_patients=1, param_scale={"nope": 2.0})
+    with pytest.raises(ValueError, match="param_scale.C"):
+        patient_models.make("pavlides", n_patients=1, param_scale={"C": 0.0})

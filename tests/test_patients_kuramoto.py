@@ -140,6 +140,11 @@ def test_full_continuous_stimulation_leaves_beta_near_20_percent_of_off(off_and_
     # DBS-Gym's own FFT measure of the same recordings agrees.
     fft = kur.fft_band_power(off_and_on["lfp"], off_and_on["model"].lfp_rate_hz)
     assert 0.05 < fft[4:].sum() / fft[:4].sum() < 0.35
+    # ... and so does DBS-Gym's evaluation measure (band-pass 12-30 Hz, smoothed spectrum,
+    # summed over 12.5-21 Hz), the one the issue's published 19.8 % is in.
+    ev = off_and_on["model"].offline_beta(off_and_on["lfp"])
+    assert ev.shape == (8,) and np.all(ev > 0)
+    assert 0.05 < ev[4:].sum() / ev[:4].sum() < 0.35
     # The symptom is beta relative to the patient's unstimulated reference.
     sym = off_and_on["model"].truth.symptom
     assert np.all(sym[4:] < 1.0)
@@ -291,3 +296,43 @@ def test_module_imports_only_numpy_scipy_and_patient_models():
         "scipy",
         "patient_models",
     }
+
+
+def test_omega_per_seed_draws_a_realization_per_patient_and_seed_as_dbs_gym_does():
+    """DBS-Gym draws new natural frequencies for every seed; with omega_per_seed = 1 a
+    nominal patient does too, from (seed, patient) alone (so batches equal single patients),
+    while omega_per_seed = 0 keeps the one nominal realization."""
+    fixed = [patient_models.make("kuramoto", n_patients=2, seed=s) for s in (0, 1)]
+    np.testing.assert_array_equal(fixed[0].omega[0], fixed[1].omega[1])
+    drawn = [
+        patient_models.make("kuramoto", n_patients=2, seed=s, omega_per_seed=1.0) for s in (0, 1)
+    ]
+    assert not np.allclose(drawn[0].omega[0], drawn[0].omega[1])
+    assert not np.allclose(drawn[0].omega[0], drawn[1].omega[0])
+    alone = patient_models.make(
+        "kuramoto", n_patients=1, seed=1, patient_ids=[1], omega_per_seed=1.0
+    )
+    np.testing.assert_array_equal(alone.omega[0], drawn[1].omega[1])
+
+
+def _duty(m, periods: int = 200) -> float:
+    on = total = 0.0
+    cyc = 0.0
+    for _ in range(periods):
+        plan = m._plan(cyc)
+        on += sum(h for h, o in zip(plan["h"], plan["on"], strict=True) if o)
+        total += sum(plan["h"])
+        cyc = plan["next_cyc"]
+    return on / total
+
+
+def test_the_pulse_train_can_follow_dbs_gyms_grid_as_run():
+    """pulse_units / pause_units set the train (DBS-Gym as run: 0.1125 of 0.8125 units on
+    average): a mean duty of 13.8 % against the configured 16.7 %, so less drive per mA."""
+    default = patient_models.make("kuramoto", n_patients=1, seed=0)
+    assert _duty(default) == pytest.approx(0.15 / 0.9, abs=1e-3)
+    m = patient_models.make("kuramoto", n_patients=1, seed=0, pulse_units=0.1125, pause_units=0.70)
+    assert (m.pulse_units, m.pause_units) == (0.1125, 0.70)
+    assert _duty(m) == pytest.approx(0.1125 / 0.8125, abs=2e-3)
+    with pytest.raises(ValueError, match="pulse_units"):
+        patient_models.make("kuramoto", n_patients=1, pulse_units=0.0)

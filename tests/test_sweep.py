@@ -204,6 +204,55 @@ def test_the_aggregate_summarises_across_seeds_and_by_setting_value(local_sweep)
     assert all(lam[n] == 0 for n in NAMES if "0.5" in n and "0.05" not in n)
 
 
+def test_each_seed_pairs_the_learned_controller_with_the_best_clinical_one_in_budget(local_sweep):
+    """Per seed, the Wilcoxon signed-rank test over the held-out patients, on the learned
+    controller's and the comparator's per-patient biomarker from the run's own summary."""
+    from scipy import stats
+
+    for g in local_sweep.data["aggregate"]["groups"]:
+        paired = g["paired"]
+        assert [r["seed"] for r in paired["rows"]] == SEEDS
+        for name, row in zip(g["runs"], paired["rows"], strict=True):
+            summary = json.loads((local_sweep.sweep_dir / name / "summary.json").read_text())
+            ctrls = summary["controllers"]
+            in_budget = [c for c in ("cdbs", "dual_threshold") if ctrls[c]["budgets_pass"]]
+            assert row["clinical_in_budget"] == in_budget
+            assert row["learned"] == "ppo_lag"
+            assert row["learned_budgets_pass"] == ctrls["ppo_lag"]["budgets_pass"]
+            if not in_budget:
+                assert row["best_clinical"] is None and row["at_least_as_good"] is None
+                continue
+            best = min(in_budget, key=lambda c: ctrls[c]["biomarker_pct_of_off"]["mean"])
+            assert row["best_clinical"] == best
+            x = ctrls["ppo_lag"]["per_patient"]["biomarker_pct_of_off"]
+            y = ctrls[best]["per_patient"]["biomarker_pct_of_off"]
+            d = [a - b for a, b in zip(x, y, strict=True)]
+            assert row["wilcoxon"]["n"] == len(d)
+            if any(v != 0 for v in d):
+                assert row["wilcoxon"]["p_value"] == pytest.approx(stats.wilcoxon(d).pvalue)
+        li = paired["learned_in_budget"]
+        assert li["runs"] == 2 and li["passed"] == sum(
+            r["learned_budgets_pass"] for r in paired["rows"]
+        )
+
+
+def test_the_sweep_page_draws_suppression_against_energy_with_the_budgets(local_sweep):
+    """sweep.html has the picture (a PNG with one point per seed and controller) and the
+    per-seed paired table; the picture's data are every seed's own cohort means."""
+    html = (local_sweep.sweep_dir / "sweep.html").read_text()
+    assert html.count("<img src='data:image/png;base64,") == 2  # one per settings group
+    assert "Wilcoxon signed-rank" in html and "best clinical in budget" in html
+    g = local_sweep.data["aggregate"]["groups"][0]
+    pts = {(p["seed"], p["controller"]): p for p in g["points"]}
+    assert len(pts) == 2 * 4
+    for name, seed in zip(g["runs"], g["seeds"], strict=True):
+        summary = json.loads((local_sweep.sweep_dir / name / "summary.json").read_text())
+        for c, e in summary["controllers"].items():
+            assert pts[seed, c]["y"] == e["biomarker_pct_of_off"]["mean"]
+            assert pts[seed, c]["x"] == e["energy"]["mean"]
+            assert pts[seed, c]["budgets"]["energy"]["budget"] == summary["budgets"]["energy"]
+
+
 def test_ray_gives_the_same_numbers_as_the_local_pool(local_sweep, ray_local, tiny, tmp_path):
     result = sweep(tiny, SEEDS, SETTINGS, tmp_path / "ray", backend="ray", report=False)
     assert result.complete and result.data["backend"] == "ray" and result.data["parallelism"] == 2
