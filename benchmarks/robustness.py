@@ -92,7 +92,7 @@ def analyse(nominal: dict[int, dict], results: list[dict]) -> dict[str, Any]:
     from neuromod.runner import mean_ci95
 
     table: dict[str, Any] = {}
-    for name in SHIFTS:
+    for name in dict.fromkeys(r["shift"] for r in results):
         mine = [r for r in results if r["shift"] == name]
         ctrls = list(next(iter(nominal.values()))["controllers"])
         per: dict[str, Any] = {}

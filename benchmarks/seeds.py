@@ -165,6 +165,68 @@ def run_scenario(name: str, seeds: list[int], settings: list[str], workers: int 
     }
 
 
+COLUMNS = (
+    ("biomarker_pct_of_off", "beta % of off"),
+    ("teed_pct_of_cdbs", "TEED % of cDBS"),
+    ("offline_beta_pct_of_off", "DBS-Gym beta % of off"),
+    ("amplitude_pct_of_cdbs", "DBS-Gym energy (Σ|I|) % of cDBS"),
+    ("shield_interventions_pct", "shield % of periods"),
+)
+
+
+def _cell(m: dict[str, Any] | None) -> str:
+    if not m or m.get("mean") is None:
+        return "-"
+    lo, hi = m["ci95"]
+    return f"{m['mean']:.1f} [{lo:.1f}, {hi:.1f}]" if m.get("n", 0) > 1 else f"{m['mean']:.1f}"
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    """The seed table and the paired tests of one ``<scenario>_seeds.json``, as Markdown."""
+    stats = doc["across_seeds"]
+    cols = [(k, h) for k, h in COLUMNS if any(k in c["metrics"] for c in stats.values())]
+    n = len(doc["seeds"])
+    lines = [
+        "| controller | " + " | ".join(h for _, h in cols) + " | seeds inside every budget |",
+        "|---" * (len(cols) + 2) + "|",
+    ]
+    for name, c in stats.items():
+        bp = c["budgets_pass"]
+        cells = [_cell(c["metrics"].get(k)) for k, _ in cols]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {bp['passed']} of {bp['runs']} |")
+    lines.append("")
+    lines.append(
+        f"Mean [Student-t 95 % interval] over the {n} seeds of each seed's cohort mean; a seed "
+        "is inside a budget when the one-sided 95 % upper bound across its held-out patients is."
+    )
+    paired = doc.get("paired")
+    if paired:
+        lines += [
+            "",
+            "| seed | learned inside every budget | failing budgets (verdict) | comparator "
+            "| learned beta % | its beta % | learned TEED % | its TEED % | median diff. | Wilcoxon p (n) |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in paired["rows"]:
+            w = r.get("wilcoxon") or {}
+            bad = {k: v for k, v in (r.get("learned_budget_verdicts") or {}).items() if v != "pass"}
+
+            def f(v: float | None) -> str:
+                return "-" if v is None else f"{v:.1f}"
+
+            p = w.get("p_value")
+            lines.append(
+                f"| {r['seed']} | {'yes' if r['learned_budgets_pass'] else 'no'} | "
+                f"{', '.join(f'{k} ({v})' for k, v in bad.items()) or '-'} | "
+                f"{(r['best_clinical'] or 'none') + ('' if not r.get('comparator_rule') or r['comparator_rule'].startswith('inside') else ' (at no more energy)')} | "
+                f"{f(r['learned_mean'])} | {f(r['clinical_mean'])} | "
+                f"{f(r['learned_energy_pct'])} | {f(r['clinical_energy_pct'])} | "
+                f"{f(w.get('median_difference'))} | "
+                f"{'-' if p is None else f'{p:.3g}'} ({w.get('n', '-')}) |"
+            )
+    return "\n".join(lines)
+
+
 def main() -> None:
     from neuromod.sweep import parse_seeds
 
@@ -173,7 +235,15 @@ def main() -> None:
     ap.add_argument("--seeds", default="0-4")
     ap.add_argument("--set", dest="settings", action="append", default=[])
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument(
+        "--table", action="store_true", help="print the committed results as Markdown, run nothing"
+    )
     args = ap.parse_args()
+    if args.table:
+        for name in args.scenarios:
+            print(f"### {name}\n")
+            print(markdown(json.loads((RESULTS / f"{name}_seeds.json").read_text())) + "\n")
+        return
     out = {"machine": machine(), "date": today()}
     for name in args.scenarios:
         out[name] = run_scenario(name, parse_seeds(args.seeds), args.settings, args.workers)

@@ -88,19 +88,36 @@ def paired_comparison(summary: dict[str, Any], metric: str = PAIRED_METRIC) -> d
     The held-out patients and their noise are the same for every controller of a run, so the
     per-patient values pair up; the Wilcoxon signed-rank test (two-sided, scipy's exact
     distribution for small n) asks whether their differences centre on zero.
-    ``at_least_as_good``: the learned mean is at or below the comparator's (None when no
-    clinical controller is inside every budget)."""
+    Where no clinical controller is inside every budget the comparator is the one that
+    suppresses most without more energy (TEED) than the learned controller
+    (``comparator_rule`` says which). ``at_least_as_good``: the learned mean is at or below
+    the comparator's (None when there is none)."""
     from scipy import stats
 
     ctrls = summary.get("controllers", {})
     learned = learned_name(summary)
     in_budget = [c for c in CLINICAL if c in ctrls and ctrls[c].get("budgets_pass")]
+    rule = "inside every budget"
+    pool = in_budget
+    if not pool and learned is not None:
+        # None inside every budget: the fairest remaining comparator is the clinical
+        # controller that suppresses most without spending more energy than the learned one.
+        rule = "no more energy than the learned (none inside every budget)"
+        e = _mean_of(ctrls[learned], "teed_pct_of_cdbs")
+        pool = [
+            c
+            for c in CLINICAL
+            if c in ctrls
+            and e is not None
+            and (_mean_of(ctrls[c], "teed_pct_of_cdbs") or float("inf")) <= e + 1e-9
+        ]
     ranked = sorted(
-        (c for c in in_budget if _mean_of(ctrls[c], metric) is not None),
+        (c for c in pool if _mean_of(ctrls[c], metric) is not None),
         key=lambda c: _mean_of(ctrls[c], metric),
     )
     best = ranked[0] if ranked else None
     row: dict[str, Any] = {
+        "comparator_rule": rule if best else None,
         "seed": summary.get("seed"),
         "metric": metric,
         "learned": learned,
@@ -139,9 +156,22 @@ def _paired_of(summaries: list[dict[str, Any]]) -> dict[str, Any] | None:
     rows = [paired_comparison(s) for s in summaries if learned_name(s)]
     if not rows:
         return None
-    compared = [r for r in rows if r["at_least_as_good"] is not None]
+    compared = [
+        r
+        for r in rows
+        if r["at_least_as_good"] is not None and r["comparator_rule"] == "inside every budget"
+    ]
+    fallback = [
+        r
+        for r in rows
+        if r["at_least_as_good"] is not None and r["comparator_rule"] != "inside every budget"
+    ]
     return {
         "rows": rows,
+        "at_least_as_good_at_no_more_energy": {
+            "yes": sum(bool(r["at_least_as_good"]) for r in fallback),
+            "compared": len(fallback),
+        },
         "learned_in_budget": {
             "passed": sum(r["learned_budgets_pass"] for r in rows),
             "runs": len(rows),
@@ -362,7 +392,8 @@ def _paired_html(paired: dict[str, Any] | None) -> str:
             "<tr>"
             f"<td>{esc(str(r['seed']))}</td>"
             f"<td>{'yes' if r['learned_budgets_pass'] else 'no'}</td>"
-            f"<td>{esc(r['best_clinical'] or 'none in budget')}</td>"
+            f"<td>{esc(r['best_clinical'] or 'none')}"
+            f"<br><small>{esc(r.get('comparator_rule') or '')}</small></td>"
             f"<td>{_fmt(r['learned_mean'])}</td><td>{_fmt(r['clinical_mean'])}</td>"
             f"<td>{_fmt(r['learned_energy_pct'])}</td><td>{_fmt(r['clinical_energy_pct'])}</td>"
             f"<td>{_fmt(w.get('median_difference'))}</td>"
@@ -377,8 +408,10 @@ def _paired_html(paired: dict[str, Any] | None) -> str:
         "controller): the Wilcoxon signed-rank test, two-sided, on the per-patient biomarker "
         "(% of off); median difference = learned − clinical (negative: the learned controller "
         f"suppresses more). Learned inside every budget on {li['passed']} of {li['runs']} "
-        f"seeds; at least as good as the comparator on {ag['yes']} of {ag['compared']} seeds "
-        "with one.</small></p><table><tr><th>seed</th><th>learned in budget</th>"
+        f"seeds; at least as good as the best clinical controller inside every budget on "
+        f"{ag['yes']} of {ag['compared']} seeds with one. Where none was inside, the "
+        "comparator is the clinical controller that suppresses most at no more energy than the "
+        "learned one.</small></p><table><tr><th>seed</th><th>learned in budget</th>"
         "<th>best clinical in budget</th><th>learned biomarker %</th><th>clinical biomarker %</th>"
         "<th>learned TEED %</th><th>clinical TEED %</th><th>median diff.</th><th>W</th>"
         "<th>p</th><th>n</th><th>at least as good</th></tr>" + "".join(rows) + "</table>"

@@ -219,10 +219,19 @@ def test_each_seed_pairs_the_learned_controller_with_the_best_clinical_one_in_bu
             assert row["clinical_in_budget"] == in_budget
             assert row["learned"] == "ppo_lag"
             assert row["learned_budgets_pass"] == ctrls["ppo_lag"]["budgets_pass"]
-            if not in_budget:
+            pool = in_budget
+            if not in_budget:  # then: the best clinical at no more energy than the learned
+                e = ctrls["ppo_lag"]["teed_pct_of_cdbs"]["mean"]
+                pool = [
+                    c
+                    for c in ("cdbs", "dual_threshold")
+                    if ctrls[c]["teed_pct_of_cdbs"]["mean"] <= e
+                ]
+            if not pool:
                 assert row["best_clinical"] is None and row["at_least_as_good"] is None
                 continue
-            best = min(in_budget, key=lambda c: ctrls[c]["biomarker_pct_of_off"]["mean"])
+            best = min(pool, key=lambda c: ctrls[c]["biomarker_pct_of_off"]["mean"])
+            assert row["comparator_rule"].startswith("inside" if in_budget else "no more energy")
             assert row["best_clinical"] == best
             x = ctrls["ppo_lag"]["per_patient"]["biomarker_pct_of_off"]
             y = ctrls[best]["per_patient"]["biomarker_pct_of_off"]
