@@ -85,30 +85,42 @@ def curves(run_dir: Path) -> list[dict[str, Any]]:
 
 
 def plot_curves(name: str, per_seed: dict[int, list[dict[str, Any]]], path: Path) -> None:
-    """Return, each constrained cost against its budget, and each lambda, one line per seed."""
+    """Top row: the return and each constrained cost against its budget; bottom row: each
+    lambda; one line per seed, against env steps."""
+    import numpy as np
+
     from neuromod.report import plots
 
-    channels = sorted({c for rows in per_seed.values() for r in rows for c in r["lambda"] or {}})
-    fig = plots._new_figure(3.2 * (1 + 2 * len(channels)) / 1.6, 3.0)
-    axes = fig.subplots(1, 1 + 2 * len(channels))
-    for seed, rows in sorted(per_seed.items()):
-        x = [r["env_steps"] for r in rows]
-        axes[0].plot(x, [r["episode_return"] for r in rows], lw=1, label=f"seed {seed}")
-        for j, c in enumerate(channels):
-            axes[1 + j].plot(x, [(r["constraint_cost"] or {}).get(c) for r in rows], lw=1)
-            axes[1 + len(channels) + j].plot(x, [(r["lambda"] or {}).get(c) for r in rows], lw=1)
-    axes[0].set_title("episode return")
-    axes[0].legend()
     first = next(iter(per_seed.values()))
+    channels = list(next((r["lambda"] for r in first if r.get("lambda")), {}))
+    cols = 1 + len(channels)
+    fig = plots._new_figure(3.0 * cols, 5.2)
+    axes = fig.subplots(2, cols, squeeze=False)
+
+    def num(v: Any) -> float:
+        return float("nan") if v is None else float(v)
+
+    for seed, rows in sorted(per_seed.items()):
+        x = np.array([num(r["env_steps"]) for r in rows])
+        ret = np.array([num(r["episode_return"]) for r in rows])
+        ok = np.isfinite(ret)  # updates in which no episode finished have no return
+        axes[0, 0].plot(x[ok], ret[ok], lw=1, label=f"seed {seed}")
+        for j, c in enumerate(channels):
+            axes[0, 1 + j].plot(x, [num((r["constraint_cost"] or {}).get(c)) for r in rows], lw=1)
+            axes[1, 1 + j].plot(x, [num((r["lambda"] or {}).get(c)) for r in rows], lw=1)
+    axes[0, 0].set_title("episode return")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    axes[1, 0].axis("off")
+    axes[1, 0].legend(handles, labels, loc="center")
     for j, c in enumerate(channels):
         b = next((r["budget"][c] for r in first if r.get("budget")), None)
         if b is not None:
-            axes[1 + j].axhline(b, color="#c62828", ls="--", lw=1)
-        axes[1 + j].set_title(f"cost: {c} (budget dashed)")
-        axes[1 + len(channels) + j].set_title(f"lambda: {c}")
-    for ax in axes:
-        ax.set_xlabel("env steps")
-    fig.suptitle(f"{name}: training over seeds")
+            axes[0, 1 + j].axhline(b, color="#c62828", ls="--", lw=1)
+        axes[0, 1 + j].set_title(f"{c} (budget dashed)")
+        axes[1, 1 + j].set_title(f"lambda: {c}")
+        axes[1, 1 + j].set_xlabel("env steps")
+    axes[0, 0].set_xlabel("env steps")
+    fig.suptitle(f"{name}: training, one line per seed")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(plots.png_bytes(fig))
 
@@ -169,7 +181,7 @@ COLUMNS = (
     ("biomarker_pct_of_off", "beta % of off"),
     ("teed_pct_of_cdbs", "TEED % of cDBS"),
     ("offline_beta_pct_of_off", "DBS-Gym beta % of off"),
-    ("amplitude_pct_of_cdbs", "DBS-Gym energy (Σ|I|) % of cDBS"),
+    ("amplitude_pct_of_cdbs", "DBS-Gym energy (summed amplitude) % of cDBS"),
     ("shield_interventions_pct", "shield % of periods"),
 )
 
@@ -185,6 +197,8 @@ def markdown(doc: dict[str, Any]) -> str:
     """The seed table and the paired tests of one ``<scenario>_seeds.json``, as Markdown."""
     stats = doc["across_seeds"]
     cols = [(k, h) for k, h in COLUMNS if any(k in c["metrics"] for c in stats.values())]
+    if not any(k == "offline_beta_pct_of_off" for k, _ in cols):  # DBS-Gym's measures only
+        cols = [(k, h) for k, h in cols if k != "amplitude_pct_of_cdbs"]
     n = len(doc["seeds"])
     lines = [
         "| controller | " + " | ".join(h for _, h in cols) + " | seeds inside every budget |",
@@ -238,7 +252,16 @@ def main() -> None:
     ap.add_argument(
         "--table", action="store_true", help="print the committed results as Markdown, run nothing"
     )
+    ap.add_argument(
+        "--plot", action="store_true", help="redraw the curves figure from the committed curves"
+    )
     args = ap.parse_args()
+    if args.plot:
+        for name in args.scenarios:
+            data = json.loads((RESULTS / f"{name}_seeds_curves.json").read_text())
+            per = {int(k): v for k, v in data["seeds"].items() if v}
+            plot_curves(name, per, FIGURES / f"{name}_seeds_curves.png")
+        return
     if args.table:
         for name in args.scenarios:
             print(f"### {name}\n")

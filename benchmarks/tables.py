@@ -116,7 +116,7 @@ FRONTIER_FRACTIONS = (0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 """Constant amplitudes of the open-loop frontier, as fractions of ``baselines.cdbs``'s."""
 
 
-def frontier(name: str, seed: int) -> list[dict]:
+def frontier(name: str, seed: int, fractions: tuple[float, ...] = FRONTIER_FRACTIONS) -> list[dict]:
     """Continuous DBS at constant lower amplitudes on the same held-out patients and noise.
 
     Energy scales with the square of the amplitude, so a lower constant amplitude is the
@@ -130,7 +130,7 @@ def frontier(name: str, seed: int) -> list[dict]:
     ev = NeuromodEvaluator(s, NullRecorder(), QuietProgress())
     kw = {"limits": ev.limits, "dt_s": ev.dt_s}
     top = float(s.baselines.cdbs.amplitude_ma)
-    amplitudes = [round(f * top, 3) for f in FRONTIER_FRACTIONS]
+    amplitudes = [round(f * top, 3) for f in fractions]
     ev.evaluate("off", make_controller("off", **kw))
     out = []
     for a in amplitudes:
@@ -142,6 +142,9 @@ def frontier(name: str, seed: int) -> list[dict]:
                 "beta_pct_of_off": _mean(m, "biomarker_pct_of_off"),
                 "beta_ci95": m["biomarker_pct_of_off"]["ci95"],
                 "teed_pct_of_cdbs": _mean(m, "teed_pct_of_cdbs"),
+                # DBS-Gym's own measures, where the model has them (Kuramoto)
+                "offline_beta_pct_of_off": _mean(m, "offline_beta_pct_of_off"),
+                "amplitude_pct_of_cdbs": _mean(m, "amplitude_pct_of_cdbs"),
                 "budgets_pass": m.get("budgets_pass"),
                 "hard_limit_violations": m["hard_limit_violations"]["total"],
             }
@@ -149,9 +152,11 @@ def frontier(name: str, seed: int) -> list[dict]:
     return out
 
 
-def write_frontier(name: str, seed: int) -> list[dict]:
+def write_frontier(
+    name: str, seed: int, fractions: tuple[float, ...] = FRONTIER_FRACTIONS
+) -> list[dict]:
     """Evaluate the frontier and write ``<name>[_seed<k>]_frontier.json``."""
-    rows_ = frontier(name, seed)
+    rows_ = frontier(name, seed, fractions)
     stem = name if seed == 0 else f"{name}_seed{seed}"
     (RESULTS / f"{stem}_frontier.json").write_text(
         json.dumps(
@@ -206,12 +211,20 @@ def main() -> None:
         help="only the constant-amplitude frontier (no training, no run directory)",
     )
     ap.add_argument("--json", action="store_true", help="print the JSON summary last (always)")
+    ap.add_argument(
+        "--fractions",
+        type=float,
+        nargs="+",
+        default=list(FRONTIER_FRACTIONS),
+        help="the frontier's constant amplitudes as fractions of baselines.cdbs's",
+    )
     args = ap.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
     results = []
     if args.frontier_only:
         for name in args.scenarios:
-            results.append({"scenario": name, "frontier": write_frontier(name, args.seed)})
+            rows_ = write_frontier(name, args.seed, tuple(args.fractions))
+            results.append({"scenario": name, "frontier": rows_})
             for f in results[-1]["frontier"]:
                 print(
                     f"{name}: constant {f['amplitude_ma']} mA: beta "
