@@ -642,6 +642,7 @@ class CohortEvaluator(NeuromodEvaluator):
         ev = cls.__new__(cls)
         ev.n = sum(p["n"] for p in parts)
         ev.teed_cdbs = parts[0]["teed_cdbs"]
+        ev.amplitude_cdbs = parts[0]["amplitude_cdbs"]
         ev.cost_names = parts[0]["cost_names"]
         ev.off = Evaluation(REFERENCE, _concat([p["off"] for p in parts]), parts[0]["off_params"])
         evals = [
@@ -709,6 +710,7 @@ def _chunk_task(task: _ChunkTask) -> dict[str, Any]:
         "off_params": off.params,
         "evals": evals,
         "teed_cdbs": ev.teed_cdbs,
+        "amplitude_cdbs": ev.amplitude_cdbs,
         "cost_names": ev.cost_names,
         "wall_s": round(time.perf_counter() - t0, 3),
         "seconds": {k: round(v, 3) for k, v in seconds.items()},

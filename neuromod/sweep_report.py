@@ -354,9 +354,9 @@ def figure_png(group: dict[str, Any]) -> bytes | None:
             color="#c62828",
         )
     ax.set_xlabel("energy (% of the reference cDBS)" if use_energy else "TEED (% of cDBS)")
-    ax.set_ylabel("biomarker (% of off); lower is more suppression")
-    ax.set_title("suppression against energy: one point per seed, mean and 95 % interval")
-    ax.legend(loc="upper right")
+    ax.set_ylabel("biomarker (% of off; lower: more suppression)")
+    ax.set_title("one small point per seed; mean and 95 % interval over seeds")
+    ax.legend(loc="best", fontsize=7)
     channels = list(budgets)
     width = 0.8 / max(len(names), 1)
     for i, name in enumerate(names):
@@ -375,8 +375,9 @@ def figure_png(group: dict[str, Any]) -> bytes | None:
     bx.axhline(1.0, color="#c62828", ls="--", lw=1)
     bx.set_xticks(range(len(channels)), channels)
     bx.set_yscale("symlog", linthresh=0.1)
-    bx.set_ylabel("cost / budget per seed (dot: mean, bar: to the upper bound)")
-    bx.set_title("budgets: at or below the line on the upper bound passes")
+    bx.set_ylim(bottom=0.0)
+    bx.set_ylabel("cost / budget (dot: mean; bar: up to the upper bound)")
+    bx.set_title("each budget per seed: passes at or under the line")
     return plots.png_bytes(fig)
 
 

@@ -405,18 +405,28 @@ def test_a_cohort_sweep_evaluates_each_seeds_own_policy_as_its_run_did(
             ]
             ours, theirs = {k: m[k] for k in keep}, {k: run_m[k] for k in keep}
             if ctrl == "ppo_lag":
-                # The policy's matrix products round differently for a batch of 1 and of 2.
-                assert _close(ours, theirs, rel=1e-7), (name, ctrl)
+                # The policy's matrix products round differently for a batch of 1 and of 2:
+                # every number within 1e-7, the interval bounds within that times the
+                # t quantile that multiplies a difference of 2 patients (t(0.975, 1) = 12.7).
+                assert _close(ours, theirs, rel=1e-7, bound_rel=12.71e-7), (name, ctrl)
             else:  # the simulation itself is bit for bit the same in any batch
                 assert ours == theirs, (name, ctrl)
 
 
-def _close(a, b, rel: float) -> bool:
-    """Nested JSON values equal, numbers within ``rel``."""
+def _close(a, b, rel: float, bound_rel: float | None = None) -> bool:
+    """Nested JSON values equal, numbers within ``rel`` (``ci95`` and ``ucb95``, the
+    interval bounds, within ``bound_rel`` when given)."""
     if isinstance(a, dict) and isinstance(b, dict):
-        return a.keys() == b.keys() and all(_close(a[k], b[k], rel) for k in a)
+        return a.keys() == b.keys() and all(
+            _close(
+                a[k], b[k], bound_rel if k in ("ci95", "ucb95") and bound_rel else rel, bound_rel
+            )
+            for k in a
+        )
     if isinstance(a, list) and isinstance(b, list):
-        return len(a) == len(b) and all(_close(x, y, rel) for x, y in zip(a, b, strict=True))
+        return len(a) == len(b) and all(
+            _close(x, y, rel, bound_rel) for x, y in zip(a, b, strict=True)
+        )
     if isinstance(a, float) or isinstance(b, float):
         return a == pytest.approx(b, rel=rel, abs=1e-12)
     return a == b
