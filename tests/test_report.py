@@ -119,6 +119,7 @@ def make_run(run_dir: Path, n_patients: int = 3, steps: int = 250, seed: int = 7
                 row.setdefault("time_in_window_pct", []).append(100 - 100 * over / steps)
                 row.setdefault("hard_limit_violations", []).append(0.0)
                 row.setdefault("shield_interventions", []).append(inter)
+                row.setdefault("shield_interventions_pct", []).append(100 * inter / steps)
                 row.setdefault("shield_mean_distance_ma", []).append(0.1 * inter / steps)
                 row.setdefault("side_effect_rate", []).append(side / steps)
                 for k, v in (("energy", energy), ("side_effect", side), ("over_suppression", over)):
@@ -341,3 +342,18 @@ def test_a_killed_run_without_summary_still_reports_its_logged_steps(tmp_path, r
     assert ev.controllers and all(c.steps_logged for c in ev.controllers.values())
     assert {c.hard_limits.status for c in ev.controllers.values()} == {NO_DATA}
     assert "data:image/png;base64," in html
+
+
+def test_one_unit_per_quantity_interventions_in_percent_and_costs_as_percent(run, built):
+    """Interventions as % of periods (not a count per patient), cost channels as % (energy
+    of cDBS, side effects and over-suppression of periods), in the tables and the headings."""
+    html, md = built
+    assert "shield interventions (% of periods)" in html
+    assert "energy ≤ 50 % of cDBS" in html and "side_effect ≤ 2 % of periods" in html
+    summary = json.loads((run / "summary.json").read_text())
+    ev = load_run(run)
+    for name, c in ev.controllers.items():
+        cell = {b.name: b.detail for b in c.budgets}["energy"]
+        mean = summary["controllers"][name]["energy"]["mean"]
+        assert cell.startswith(f"{100 * mean:.4g} %"), (cell, mean)
+    assert "interventions (% of logged periods)" in md
