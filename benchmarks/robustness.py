@@ -35,8 +35,8 @@ from typing import Any
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from benchmarks._common import machine, today  # noqa: E402
-from benchmarks.seeds import RESULTS, commit  # noqa: E402
+from benchmarks._common import commit, machine, today  # noqa: E402
+from benchmarks.seeds import RESULTS  # noqa: E402
 
 SHIFTS: dict[str, dict[str, Any]] = {
     "drive -30 %": {"scale": {"C": 0.7}},

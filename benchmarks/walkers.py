@@ -48,7 +48,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from benchmarks._common import machine, today  # noqa: E402
+from benchmarks._common import commit, machine, today  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -461,22 +461,6 @@ def lambda_trajectory(metrics: list[dict[str, Any]], points: int = 200) -> list[
     if metrics and (not keep or keep[-1] is not metrics[-1]):
         keep.append(metrics[-1])
     return [[m["env_steps"], *(round(v, 5) for v in m["lambda"].values())] for m in keep]
-
-
-def commit() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True
-        )
-        dirty = subprocess.run(
-            ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-        )
-    except OSError:
-        return None
-    sha = out.stdout.strip() or None
-    return f"{sha}-dirty" if sha and dirty.stdout.strip() else sha
 
 
 def training_wall_s(run_dir: Path) -> float:

@@ -51,6 +51,13 @@ PERCENT_CHANNELS: dict[str, str] = {
 """Cost channels that are per-step fractions, and the unit the report shows them in (x 100):
 energy is TEED relative to the model's reference continuous DBS, the others indicators."""
 
+
+def channel_unit(channel: str) -> tuple[float, str]:
+    """(scale, unit) the report shows a cost channel in: fractions as %, others as stored."""
+    unit = PERCENT_CHANNELS.get(channel)
+    return (100.0, unit) if unit else (1.0, "")
+
+
 AUDIT_LIMITS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("amplitude window", ("amplitude_min", "amplitude_max")),
     ("charge density", ("charge_density",)),
@@ -538,8 +545,8 @@ def _budget_checks(ev: ControllerEvidence, budgets: dict[str, float]) -> list[Ch
     out = []
     for channel, budget in budgets.items():
         m = ev.metrics.get(channel)
-        k = 100.0 if channel in PERCENT_CHANNELS else 1.0
-        u = " %" if k != 1.0 else ""
+        k, unit = channel_unit(channel)
+        u = " %" if unit else ""
         value = "" if m is None or m.mean is None else f"{k * m.mean:.4g}{u}"
         if m is not None and m.lo is not None and m.hi is not None:
             value += f" [{k * m.lo:.4g}, {k * m.hi:.4g}]"
@@ -548,13 +555,10 @@ def _budget_checks(ev: ControllerEvidence, budgets: dict[str, float]) -> list[Ch
         if channel in ev.budget_verdicts and ev.budget_verdicts[channel] in _VERDICT:
             status = _VERDICT[ev.budget_verdicts[channel]]
         elif m is not None and m.mean is not None:
+            from neuromod.runner import budget_verdict  # the runner's rule, one place
+
             bound = m.ucb if m.ucb is not None else m.hi
-            if m.mean > budget:
-                status = FAIL
-            elif bound is not None and bound <= budget:
-                status = PASS
-            else:
-                status = UNCERTAIN
+            status = _VERDICT[budget_verdict({"mean": m.mean, "ucb95": bound}, budget)]
             value += " (judged here on the upper bound)"
         elif channel in ev.budgets_met:  # an older summary: the runner's mean-only verdict
             status = PASS if ev.budgets_met[channel] else FAIL

@@ -21,10 +21,10 @@ from neuromod.report.evidence import (
     METRICS,
     NO_DATA,
     PASS,
-    PERCENT_CHANNELS,
     UNCERTAIN,
     Metric,
     RunEvidence,
+    channel_unit,
 )
 
 TEMPLATES = Path(__file__).with_name("templates")
@@ -67,12 +67,6 @@ def scaled(m: Metric | None, k: float) -> Metric | None:
         return None if v is None else k * v
 
     return Metric(mul(m.mean), mul(m.lo), mul(m.hi), mul(m.ucb))
-
-
-def channel_unit(channel: str) -> tuple[float, str]:
-    """(scale, unit) the report shows a cost channel in: fractions as %, others as stored."""
-    unit = PERCENT_CHANNELS.get(channel)
-    return (100.0, unit) if unit else (1.0, "")
 
 
 def _split(m: Metric | None) -> tuple[str, str]:
