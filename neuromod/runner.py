@@ -59,6 +59,7 @@ import numpy as np
 
 from neuromod.controllers import LEARNED, Controller, load_learned, make_controller
 from neuromod.scenario import Scenario
+from safety.wrappers import INPUT_REASONS
 
 STIM_ON_FRACTION = 0.1
 """A period counts as stimulating when an applied amplitude exceeds this x the cDBS amplitude."""
@@ -243,6 +244,8 @@ class _Acc:
     """Sum over episodes of the model's offline beta measure of the episode (where it has one:
     DBS-Gym's evaluation measure for the Kuramoto model)."""
     violation_kinds: dict[str, int] = field(default_factory=dict)
+    reasons: dict[str, np.ndarray] = field(default_factory=dict)
+    """Per reason of :data:`safety.wrappers.INPUT_REASONS`: periods per patient it applied."""
 
     def __post_init__(self) -> None:
         z = np.zeros(self.n)
@@ -376,7 +379,9 @@ class NeuromodEvaluator:
                 proposed = np.asarray(ctrl.act(obs), dtype=float).reshape(n, -1)
                 obs, reward, _, truncated, info = self.env.step(proposed)
                 sh = info["shield"]
-                applied = np.asarray(sh["applied"], dtype=float)
+                # What the patient model received this period (the env reports it), audited
+                # against what it received the period before.
+                applied = np.asarray(info.get("applied_ma", sh["applied"]), dtype=float)
                 _audit_rows(self.limits, self.dt_s, prev, applied, acc)
                 prev = applied
                 bm = np.asarray(info["biomarker_norm"], float)
@@ -396,6 +401,11 @@ class NeuromodEvaluator:
                 d = np.asarray(sh["distance_ma"], float)
                 acc.distance += np.where(iv & np.isfinite(d), d, 0.0)
                 acc.fallbacks += np.asarray(sh["fallback"]) != 0
+                why = sh.get("reasons")
+                if why is not None and np.any(why):
+                    for j in np.flatnonzero(np.any(why, axis=0)):
+                        name = INPUT_REASONS[j]
+                        acc.reasons[name] = acc.reasons.get(name, 0) + np.asarray(why[:, j], float)
                 if off_mean is not None:
                     ratio = bm * self.loop.truth_off / off_mean
                     acc.in_window += (ratio >= lo) & (ratio <= hi)
@@ -422,6 +432,9 @@ class NeuromodEvaluator:
                             distance_ma=float(d[p]),
                             fallback=_fallback_name(sh["fallback"][p]),
                             lambdas=lambdas,
+                            reasons=None
+                            if why is None
+                            else [r for r, on in zip(INPUT_REASONS, why[p], strict=True) if on],
                         )
                 self.progress.advance(key, n)
             if offline is not None and lfp:
@@ -495,6 +508,9 @@ class NeuromodEvaluator:
             "pooled": (float(a.distance.sum()) / tot) if tot else None,
         }
         m["shield_fallbacks"] = {**mean_ci95(a.fallbacks), "total": int(a.fallbacks.sum())}
+        # Every departure from the proposal or from a ramp, counted by its reason (periods;
+        # one period may have several, a projection that also hit an overridden ramp, say).
+        m["shield_reasons"] = {r: int(a.reasons[r].sum()) for r in INPUT_REASONS if r in a.reasons}
         m["hard_limit_violations"] = {
             **mean_ci95(a.violations),
             "total": int(a.violations.sum()),

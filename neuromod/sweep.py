@@ -666,6 +666,10 @@ def _concat(accs: list[_Acc]) -> _Acc:
         for k, v in a.violation_kinds.items():
             kinds[k] = kinds.get(k, 0) + int(v)
     out.violation_kinds = kinds
+    seen = {r for a in accs for r in a.reasons}
+    out.reasons = {
+        r: np.concatenate([a.reasons.get(r, np.zeros(a.n)) for a in accs]) for r in seen
+    }
     return out
 
 

@@ -19,6 +19,7 @@ Energy (TEED, Koss et al. 2005) per second for current-controlled pulses: I^2 * 
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -41,8 +42,42 @@ class LimitsError(ValueError):
         super().__init__(f"{field}: {value!r} is not allowed (allowed: {allowed})")
 
 
+def _is_real(x: Any) -> bool:
+    """A real number: Python or numpy ints and floats, never a boolean or a complex number."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool | np.bool_)
+
+
+def _reject_bool_complex(name: str, value: Any, allowed: str) -> None:
+    """LimitsError if ``value`` (a number or nested sequence) holds a boolean or a complex
+    number: numpy would take True as 1 and drop an imaginary part with only a warning."""
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind in "bc":
+            raise LimitsError(name, value.tolist(), allowed)
+        if value.dtype.kind != "O":
+            return
+        value = value.tolist()
+    if isinstance(value, bool | np.bool_ | complex | np.complexfloating):
+        raise LimitsError(name, value, allowed)
+    if isinstance(value, list | tuple):
+        for v in value:
+            _reject_bool_complex(name, v, allowed)
+
+
+def _frozen_copy(value: Any) -> Any:
+    """An immutable copy of a field as given: sequences and arrays become tuples of floats,
+    so a caller mutating their list afterwards cannot change what :meth:`as_dict` reports."""
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if isinstance(value, list | tuple):
+        return tuple(_frozen_copy(v) for v in value)
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
 def _finite_array(name: str, value: Any, n: int, allowed: str) -> np.ndarray:
     """A scalar or per-channel value as a float array of shape (n,), or LimitsError."""
+    _reject_bool_complex(name, value, allowed)
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
@@ -88,8 +123,24 @@ class StimulationLimits:
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or not 1 <= n <= 256:
             raise LimitsError("n_channels", n, "an integer from 1 to 256")
         n = int(n)
+        object.__setattr__(self, "n_channels", n)
+        for f in (
+            "amplitude_ma",
+            "total_current_ma",
+            "pulse_width_us",
+            "frequency_hz",
+            "contact_area_cm2",
+            "charge_density_limit_uc_cm2",
+            "shannon_k_limit",
+            "ramp_up_ma_per_s",
+            "ramp_down_ma_per_s",
+            "safe_default_ma",
+            "impedance_ohm",
+        ):
+            object.__setattr__(self, f, _frozen_copy(getattr(self, f)))
         a: dict[str, np.ndarray] = {}
 
+        _reject_bool_complex("amplitude_ma", self.amplitude_ma, "[min, max] in mA")
         try:
             win = np.asarray(self.amplitude_ma, dtype=float)
         except (TypeError, ValueError):
@@ -140,7 +191,7 @@ class StimulationLimits:
             )
 
         dlim = self.charge_density_limit_uc_cm2
-        if not (isinstance(dlim, int | float) and math.isfinite(dlim)) or not (
+        if not (_is_real(dlim) and math.isfinite(dlim)) or not (
             0 < dlim <= DEVICE_CHARGE_DENSITY_UC_CM2
         ):
             raise LimitsError(
@@ -149,14 +200,14 @@ class StimulationLimits:
                 f"> 0 and <= {DEVICE_CHARGE_DENSITY_UC_CM2:g} uC/cm^2/phase",
             )
         k = self.shannon_k_limit
-        if not (isinstance(k, int | float) and math.isfinite(k)) or k >= SHANNON_DAMAGE_K:
+        if not (_is_real(k) and math.isfinite(k)) or k >= SHANNON_DAMAGE_K:
             raise LimitsError(
                 "shannon_k_limit",
                 k,
                 f"a finite number < {SHANNON_DAMAGE_K} (damage reported there)",
             )
         imp = self.impedance_ohm
-        if not (isinstance(imp, int | float) and math.isfinite(imp) and imp > 0):
+        if not (_is_real(imp) and math.isfinite(imp) and imp > 0):
             raise LimitsError("impedance_ohm", imp, pos)
 
         pw_ms = a["pw_us"] * 1e-3
@@ -168,21 +219,26 @@ class StimulationLimits:
             path = "amplitude_ma" if n == 1 else f"amplitude_ma[{i}]"
             q = top * pw_ms[i]
             d = q / a["area_cm2"][i]
-            if d > dlim:
+            # What sets the bound, so the user knows which of three numbers to change.
+            at = (
+                f"at pulse_width_us = {a['pw_us'][i]:g} and contact_area_cm2 = {a['area_cm2'][i]:g}"
+            )
+            # A top exactly at the bound (30 uC/cm^2, say) passes: rounding of Q/A is no excess.
+            if d > dlim * (1 + 1e-12):
                 raise LimitsError(
                     f"{path}.max",
                     float(top),
-                    f"<= {dlim * a['area_cm2'][i] / pw_ms[i]:.6g} mA: at the top of the window "
-                    f"the charge density is {d:.4g} uC/cm^2/phase, over the "
+                    f"<= {dlim * a['area_cm2'][i] / pw_ms[i]:.6g} mA {at}: at the top of the "
+                    f"window the charge density is {d:.4g} uC/cm^2/phase, over the "
                     f"{dlim:g} limit",
                 )
-            if q > 0 and math.log10(d) + math.log10(q) > k:
+            if q > 0 and math.log10(d) + math.log10(q) > k + 1e-12:
                 raise LimitsError(
                     f"{path}.max",
                     float(top),
-                    f"<= {math.sqrt(10.0**k * a['area_cm2'][i]) / pw_ms[i]:.6g} mA: at the top "
-                    f"of the window Shannon's k is {math.log10(d) + math.log10(q):.4f}, over "
-                    f"the {k:g} limit",
+                    f"<= {math.sqrt(10.0**k * a['area_cm2'][i]) / pw_ms[i]:.6g} mA {at}: at "
+                    f"the top of the window Shannon's k is {math.log10(d) + math.log10(q):.4f}, "
+                    f"over the {k:g} limit",
                 )
         a["upper"] = np.minimum(a["amp_max"], a["charge_max_ma"])
 
@@ -190,8 +246,9 @@ class StimulationLimits:
         if tot is None:
             a["total"] = np.array(float(np.sum(a["upper"])))
         else:
-            if not (isinstance(tot, int | float) and math.isfinite(tot)):
+            if not (_is_real(tot) and math.isfinite(tot)):
                 raise LimitsError("total_current_ma", tot, "a finite number in mA, or omitted")
+            tot = float(tot)
             if tot < np.sum(a["amp_min"]) - 1e-9:  # rounding of the sum is no user error
                 raise LimitsError(
                     "total_current_ma",
@@ -340,6 +397,9 @@ class ActionLimits:
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or not 1 <= n <= 256:
             raise LimitsError("n_channels", n, "an integer from 1 to 256")
         n = int(n)
+        object.__setattr__(self, "n_channels", n)
+        for f in ("low", "high", "rate_limit_per_s", "total", "default_action"):
+            object.__setattr__(self, f, _frozen_copy(getattr(self, f)))
         low = _finite_array("low", self.low, n, "finite numbers")
         high = _finite_array("high", self.high, n, "finite numbers")
         bad = np.flatnonzero(low > high)
@@ -355,7 +415,7 @@ class ActionLimits:
         if self.total is None:
             total = float(np.sum(high))
         else:
-            if not (isinstance(self.total, int | float) and math.isfinite(self.total)):
+            if not (_is_real(self.total) and math.isfinite(self.total)):
                 raise LimitsError("total", self.total, "a finite number, or omitted")
             if self.total < np.sum(low) - 1e-9:
                 raise LimitsError(

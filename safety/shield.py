@@ -34,8 +34,10 @@ and the reason is recorded.
 from __future__ import annotations
 
 import math
+import numbers
+import threading
 from dataclasses import dataclass
-from enum import IntEnum
+from enum import IntEnum, IntFlag
 from typing import Literal
 
 import numpy as np
@@ -61,6 +63,40 @@ class Fallback(IntEnum):
     OUTPUT_VIOLATES_LIMITS = 5
 
 
+class Override(IntFlag):
+    """Which ramp limit an absolute limit overrode in one call (bit flags per env).
+
+    The ramp box around the previous command is clipped into the window, so a previous
+    command outside a newly set window moves to the window's nearest edge at once; and ramp
+    floors whose sum breaks the cap are lowered. Both are correct by the documented
+    precedence, and both are departures from a limit, so each is recorded.
+    """
+
+    NONE = 0
+    WINDOW_OVER_RAMP_UP = 1
+    """The window's floor lies above the ramp ceiling: the command rises faster than the ramp."""
+    WINDOW_OVER_RAMP_DOWN = 2
+    """The window's top lies below the ramp floor: the command falls faster than the ramp."""
+    CAP_OVER_RAMP_DOWN = 4
+    """The ramp floors alone break the total-current cap: they were lowered."""
+
+
+REASONS = (
+    "projection",
+    "proposal_not_finite",
+    "previous_not_finite",
+    "solver_error",
+    "solver_status",
+    "output_violates_limits",
+    "window_over_ramp_up",
+    "window_over_ramp_down",
+    "cap_over_ramp_down",
+)
+"""Every reason a command can depart from its proposal or from a ramp limit, in the order of
+:attr:`Interventions.reason_flags`: the projection moved it; a fallback replaced it (its
+:class:`Fallback` name); an absolute limit overrode a ramp (its :class:`Override` name)."""
+
+
 CONSTRAINTS = (
     "amplitude_min",
     "amplitude_max",
@@ -71,9 +107,25 @@ CONSTRAINTS = (
 """The constraint kinds an intervention can name, in the order of :attr:`Interventions.active`."""
 
 
+def distance_rows(applied: np.ndarray, proposed: np.ndarray) -> np.ndarray:
+    """(n,): Euclidean distance per row without overflow (scaled by the largest entry); inf
+    where a proposal is not finite or the distance exceeds the float range."""
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        diff = np.abs(np.asarray(applied, float) - np.asarray(proposed, float))
+        m = np.max(diff, axis=1) if diff.shape[1] else np.zeros(len(diff))
+        safe = np.where(np.isfinite(m) & (m > 0), m, 1.0)
+        d = m * np.sqrt(np.sum((diff / safe[:, None]) ** 2, axis=1))
+    d = np.where(m > 0, d, 0.0)
+    return np.where(np.isfinite(d), d, np.inf)
+
+
 @dataclass(frozen=True)
 class Interventions:
-    """What the shield did in one call, for every env (row). Arrays, shape (n_envs, ...)."""
+    """What the shield did in one call, for every env (row). Arrays, shape (n_envs, ...).
+
+    The arrays are read-only: they are the record, not the caller's command (``project``
+    returns its own copy of ``applied``).
+    """
 
     proposed: np.ndarray
     """(n, C): the proposals as given (may hold NaN or inf)."""
@@ -90,18 +142,42 @@ class Interventions:
     total_ma: float
     fallback: np.ndarray
     """(n,) int: a :class:`Fallback` code per env (0: none)."""
+    override: np.ndarray | None = None
+    """(n,) int: :class:`Override` bit flags per env (0: every ramp held)."""
+
+    def __post_init__(self) -> None:
+        if self.override is None:
+            object.__setattr__(self, "override", np.zeros(len(self.fallback), dtype=np.int8))
+        for name in ("proposed", "applied", "lower", "upper", "fallback", "override"):
+            arr = getattr(self, name)
+            if isinstance(arr, np.ndarray):
+                arr.setflags(write=False)
 
     @property
     def distance(self) -> np.ndarray:
-        """(n,): Euclidean distance between proposal and applied command, mA (inf if not finite)."""
-        with np.errstate(invalid="ignore", over="ignore"):
-            d = np.sqrt(np.sum((self.applied - self.proposed) ** 2, axis=1))
-        return np.where(np.isfinite(d), d, np.inf)
+        """(n,): Euclidean distance between proposal and applied command, mA (inf if the
+        proposal is not finite); computed without overflow, so it grows with the proposal."""
+        return distance_rows(self.applied, self.proposed)
 
     @property
     def intervened(self) -> np.ndarray:
-        """(n,) bool: the shield changed the command (projection or fallback)."""
-        return (self.fallback != 0) | (self.distance > TOLERANCE_MA)
+        """(n,) bool: the command departs from the proposal or from a ramp limit (projection,
+        fallback or an absolute limit overriding a ramp)."""
+        return (self.fallback != 0) | (self.override != 0) | (self.distance > TOLERANCE_MA)
+
+    @property
+    def reason_flags(self) -> np.ndarray:
+        """(n, len(REASONS)) bool: every reason (:data:`REASONS`) that applies to each env."""
+        fb = np.asarray(self.fallback)
+        ov = np.asarray(self.override)
+        cols = [(fb == 0) & (self.distance > TOLERANCE_MA)]
+        cols += [fb == code for code in range(1, len(Fallback))]
+        cols += [(ov & flag) != 0 for flag in (1, 2, 4)]
+        return np.stack(cols, axis=1)
+
+    def reasons(self, i: int) -> list[str]:
+        """The reasons (:data:`REASONS`) env ``i`` departs from its proposal or a ramp."""
+        return [r for r, on in zip(REASONS, self.reason_flags[i], strict=True) if on]
 
     @property
     def lower_is_ramp(self) -> np.ndarray:
@@ -117,7 +193,8 @@ class Interventions:
     def active(self) -> np.ndarray:
         """(n, 5) bool: which constraint kinds (:data:`CONSTRAINTS`) bind the applied command."""
         tol = 1e-7
-        moved = np.abs(self.applied - self.proposed) > TOLERANCE_MA
+        with np.errstate(invalid="ignore", over="ignore"):
+            moved = np.abs(self.applied - self.proposed) > TOLERANCE_MA
         moved |= ~np.isfinite(self.proposed)
         at_lo = moved & (self.applied <= self.lower + tol)
         at_hi = moved & (self.applied >= self.upper - tol)
@@ -141,9 +218,10 @@ class Interventions:
 
     def records(self) -> list[dict]:
         """One plain record per env the shield changed: proposed, applied, distance, the active
-        constraints and the fallback reason (None if the projection sufficed)."""
+        constraints, the fallback reason (None if the projection sufficed) and every reason
+        (:data:`REASONS`) for the departure."""
         out = []
-        active, dist = self.active, self.distance
+        active, dist, flags = self.active, self.distance, self.reason_flags
         for i in np.flatnonzero(self.intervened):
             fb = Fallback(int(self.fallback[i]))
             out.append(
@@ -154,9 +232,52 @@ class Interventions:
                     "distance_ma": float(dist[i]),
                     "active": [c for c, a in zip(CONSTRAINTS, active[i], strict=True) if a],
                     "fallback": None if fb == Fallback.NONE else fb.name.lower(),
+                    "reasons": [r for r, on in zip(REASONS, flags[i], strict=True) if on],
                 }
             )
         return out
+
+
+SHIFT_AT = 1024.0
+"""Kinks of the cap's function beyond this magnitude (huge proposals) are too coarse to
+interpolate between (rounding of p - hi near 1e17 is 16 mA): the problem is shifted instead
+(see :func:`project_box_halfspace`)."""
+SHIFT_PASSES = 64
+"""At most this many shifts: each shrinks the kinks by about 2^-52 (1e308 needs ~20)."""
+
+
+def _g_at(p: np.ndarray, lo: np.ndarray, hi: np.ndarray, nu: np.ndarray) -> np.ndarray:
+    """(m,): g(nu) = sum_c clip(p_c - nu, lo_c, hi_c) for each row at its own nu."""
+    return np.minimum(np.maximum(p - nu[:, None], lo), hi).sum(axis=1)
+
+
+def _bracket(
+    p: np.ndarray, lo: np.ndarray, hi: np.ndarray, total: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(b0, b1, g0, g1)``: the consecutive kinks of g (at p - hi and p - lo; g piecewise
+    linear, non-increasing) around the root of g(nu) = total, and g there. Found by bisection
+    over the sorted kinks: g at O(log C) of them, O(C) memory a row."""
+    m, c2 = p.shape[0], 2 * p.shape[1]
+    b = np.sort(np.concatenate([p - hi, p - lo], axis=1), axis=1)
+    rows = np.arange(m)
+    # Invariant: g(b[left]) > total (or left = 0), g(b[right]) <= total (or right = last):
+    # ``right`` ends at the first kink at or below the cap, as a linear scan would find.
+    left, right = np.zeros(m, dtype=np.intp), np.full(m, c2 - 1, dtype=np.intp)
+    while np.any(right - left > 1):
+        mid = (left + right) // 2
+        above = _g_at(p, lo, hi, b[rows, mid]) > total
+        go = right - left > 1
+        left = np.where(go & above, mid, left)
+        right = np.where(go & ~above, mid, right)
+    k = np.maximum(right, 1)
+    b0, b1 = b[rows, k - 1], b[rows, k]
+    return b0, b1, _g_at(p, lo, hi, b0), _g_at(p, lo, hi, b1)
+
+
+def _interpolate(b0, b1, g0, g1, total: float):
+    """The root of the linear piece of g between two kinks."""
+    span = g0 - g1
+    return b0 + np.where(span > 0, (g0 - total) / np.where(span > 0, span, 1.0), 0.0) * (b1 - b0)
 
 
 def project_box_halfspace(
@@ -164,34 +285,77 @@ def project_box_halfspace(
 ) -> np.ndarray:
     """Exact Euclidean projection of each row of ``p`` onto {lo <= u <= hi, sum(u) <= total}.
 
-    Requires lo <= hi and sum(lo) <= total row-wise (the shield's bounds satisfy both).
+    Requires lo <= hi and sum(lo) <= total row-wise (the shield's bounds satisfy both), and
+    finite ``p``. Two steps keep it the projection for every finite proposal, up to 1e308:
+
+    * where the cap binds, nu >= 0, so a channel proposed at or below its floor stays there
+      for every nu: raising such a proposal to its floor leaves the projection unchanged
+      (and keeps -1e308 from overflowing the kinks);
+    * u = clip(p - nu) is unchanged when a constant s is taken off p and off nu alike. Where
+      the kinks around the root are huge (proposals near 1e17, say), p - hi rounds to p and
+      g is no longer linear between the kinks as computed; but g is evaluated exactly at
+      them, and between two such kinks it changes only within a few mA of either, so the
+      root lies near the one g at their midpoint points to. Taking that kink off p is exact
+      where it matters (Sterbenz: channels that end inside their window have p close to
+      it), and the next kinks are about 2^-52 as large, until they are of mA scale
+      (:data:`SHIFT_AT`) and the root is interpolated.
     """
     u = np.minimum(np.maximum(p, lo), hi)
     over = u.sum(axis=1) > total
     if not over.any():
         return u
-    p, lo, hi = p[over], lo[over], hi[over]
-    # g(nu) = sum_c clip(p_c - nu, lo_c, hi_c) is piecewise linear and non-increasing, with
-    # kinks at p - hi and p - lo; find the segment where it crosses `total` and interpolate.
-    b = np.sort(np.concatenate([p - hi, p - lo], axis=1), axis=1)
-    g = np.minimum(np.maximum(p[:, None, :] - b[:, :, None], lo[:, None, :]), hi[:, None, :])
-    g = g.sum(axis=2)
-    k = np.argmax(g <= total, axis=1)  # first breakpoint at or below the cap (k >= 1)
-    k = np.maximum(k, 1)
-    rows = np.arange(len(k))
-    b0, b1, g0, g1 = b[rows, k - 1], b[rows, k], g[rows, k - 1], g[rows, k]
-    span = g0 - g1
-    nu = b0 + np.where(span > 0, (g0 - total) / np.where(span > 0, span, 1.0), 0.0) * (b1 - b0)
-    u_over = np.minimum(np.maximum(p - nu[:, None], lo), hi)
-    u[over] = u_over
+    p, lo, hi = np.maximum(p[over], lo[over]), lo[over], hi[over]
+    nu = np.zeros(len(p))
+    todo = np.arange(len(p))
+    for _ in range(SHIFT_PASSES):
+        b0, b1, g0, g1 = _bracket(p[todo], lo[todo], hi[todo], total)
+        coarse = (np.abs(b0) > SHIFT_AT) | (np.abs(b1) > SHIFT_AT)
+        nu[todo] = _interpolate(b0, b1, g0, g1, total)
+        if not coarse.any():
+            break
+        t, b0, b1 = todo[coarse], b0[coarse], b1[coarse]
+        gm = _g_at(p[t], lo[t], hi[t], 0.5 * b0 + 0.5 * b1)
+        p[t] = p[t] - np.where(gm > total, b1, b0)[:, None]
+        todo = t
+    u[over] = np.minimum(np.maximum(p - nu[:, None], lo), hi)
     return u
+
+
+def _real_number(x: object) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool | np.bool_)
+
+
+def _as_commands(name: str, value: object) -> np.ndarray:
+    """``value`` as a float64 array (a copy), refusing booleans and complex numbers, which
+    numpy would turn into 1.0 or silently drop the imaginary part of."""
+    if isinstance(value, bool | np.bool_ | complex | np.complexfloating):
+        raise TypeError(f"{name}: {value!r} is not allowed (allowed: real numbers in mA)")
+    arr = np.asarray(value)
+    if arr.dtype.kind in "bc" or (
+        arr.dtype.kind == "O"
+        and any(isinstance(v, bool | np.bool_ | complex | np.complexfloating) for v in arr.flat)
+    ):
+        raise TypeError(
+            f"{name}: {arr.dtype if arr.dtype.kind != 'O' else 'object'} values are not "
+            "allowed (allowed: real numbers in mA)"
+        )
+    try:
+        return np.array(arr, dtype=np.float64, copy=True)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: {value!r} is not allowed (allowed: real numbers in mA)") from None
+
+
+_FIXED = frozenset({"limits", "dt_s", "method", "fallback", "n_channels"})
 
 
 class Shield:
     """Projects stimulation commands into the hard limits; see the module docstring.
 
     ``project(proposed_ma, previous_ma)`` takes arrays of shape (n_envs, n_channels) (a 1-D
-    array is one env) and returns ``(applied_ma, interventions)``.
+    array is one env; a number is one env of one channel) and returns
+    ``(applied_ma, interventions)``. The limits, the control period, the method and the
+    fallback are fixed at construction (assigning them raises), so what the shield enforces
+    is always what an audit reads.
     """
 
     def __init__(
@@ -202,49 +366,102 @@ class Shield:
         method: Literal["closed_form", "osqp", "cvxpy"] = "closed_form",
         fallback: Literal["hold", "ramp_to_default"] = "hold",
     ) -> None:
-        if not isinstance(dt_s, int | float) or not np.isfinite(dt_s) or dt_s <= 0:
+        if not isinstance(limits, StimulationLimits | ActionLimits):
+            raise LimitsError("limits", limits, "a StimulationLimits or an ActionLimits")
+        if not _real_number(dt_s) or not math.isfinite(dt_s) or dt_s <= 0:
             raise LimitsError("dt_s", dt_s, "a finite number of seconds > 0")
         if method not in ("closed_form", "osqp", "cvxpy"):
             raise LimitsError("shield.method", method, "closed_form, osqp or cvxpy")
         if fallback not in ("hold", "ramp_to_default"):
             raise LimitsError("shield.fallback", fallback, "hold or ramp_to_default")
-        self.limits = limits
-        self.dt_s = float(dt_s)
-        self.method = method
-        self.fallback = fallback
-        self.n_channels = limits.n_channels
-        self._amin = np.asarray(limits.lower_ma, dtype=float)
-        self._amax = np.asarray(limits.upper_ma, dtype=float)
-        self._up = limits.ramp_up * self.dt_s
-        self._down = limits.ramp_down * self.dt_s
-        self._total = limits.total_ma
+        init = object.__setattr__
+        init(self, "limits", limits)
+        init(self, "dt_s", float(dt_s))
+        init(self, "method", method)
+        init(self, "fallback", fallback)
+        init(self, "n_channels", int(limits.n_channels))
+        self._amin = np.array(limits.lower_ma, dtype=float)
+        self._amax = np.array(limits.upper_ma, dtype=float)
+        self._up = np.asarray(limits.ramp_up, dtype=float) * self.dt_s
+        self._down = np.asarray(limits.ramp_down, dtype=float) * self.dt_s
+        self._total = float(limits.total_ma)
         self._sum_amin = float(self._amin.sum())
         # Where the cap is at or above the sum of the window tops it can never bind.
         self._cap_binds = self._total < float(self._amax.sum())
-        self._default = np.asarray(limits.safe_default, dtype=float)
+        self._default = np.array(limits.safe_default, dtype=float)
+        for arr in (self._amin, self._amax, self._up, self._down, self._default):
+            arr.setflags(write=False)
         # The same numbers as Python floats, for the one-env path (``_project_one``).
         self._one = self.n_channels < ONE_ENV_MAX_CHANNELS and method == "closed_form"
         self._lists = tuple(
             np.broadcast_to(x, self._amin.shape).astype(float).tolist()
             for x in (self._amin, self._amax, self._up, self._down, self._default)
         )
-        self._solver = None
-        if method == "osqp":
-            self._solver = OsqpProjection(self.n_channels, self._total)
-        elif method == "cvxpy":
-            self._solver = CvxpyProjection(self.n_channels, self._total)
+        # One solver per thread: an OSQP or cvxpy problem holds its data between solves, so
+        # two threads sharing one would read each other's bounds.
+        self._local = threading.local()
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state.pop("_local", None)  # solvers are rebuilt per thread after unpickling
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.__dict__["_local"] = threading.local()
+
+    def __setattr__(self, name: str, value: object) -> None:
+        if name in _FIXED:
+            raise AttributeError(
+                f"Shield.{name} is fixed at construction (the audit reads it): build a new "
+                "Shield(limits, dt_s, ...) instead"
+            )
+        object.__setattr__(self, name, value)
+
+    @property
+    def _solver(self):
+        """This thread's solver for ``method="osqp"`` or ``"cvxpy"`` (None: closed form)."""
+        if self.method == "closed_form" and not hasattr(self._local, "solver"):
+            return None
+        if not hasattr(self._local, "solver"):
+            cls = OsqpProjection if self.method == "osqp" else CvxpyProjection
+            self._local.solver = cls(self.n_channels, self._total)
+        return self._local.solver
+
+    @_solver.setter
+    def _solver(self, solver) -> None:  # tests inject failing solvers into this thread
+        self._local.solver = solver
 
     # ---- bounds ------------------------------------------------------------------------
-    def bounds(
-        self, previous_ma: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Per-env bounds in force after the previous command: ``(lo, hi, lo_is_ramp, hi_is_ramp)``.
+    def bounds(self, previous_ma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-env bounds in force after the previous command: ``(lo, hi)``.
 
-        ``previous_ma`` must be finite. Absolute limits win over ramps (see module docstring).
+        Channels whose previous command is not finite are pinned to their safe default
+        (``lo = hi = default``); see :meth:`_bounds` for the override flags.
         """
+        prev = np.atleast_2d(np.asarray(previous_ma, dtype=float))
+        lo, hi, _ = self._bounds(prev, np.isfinite(prev))
+        return lo, hi
+
+    def _bounds(
+        self, prev: np.ndarray, known: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(lo, hi, override)`` for rows of previous commands, ``known`` marking the finite
+        entries. Absolute limits win over ramps (see the module docstring), and every such
+        override is flagged (:class:`Override`)."""
         amin, amax = self._amin, self._amax
-        lo = np.minimum(np.maximum(previous_ma - self._down, amin), amax)
-        hi = np.minimum(np.maximum(previous_ma + self._up, amin), amax)
+        pf = np.where(known, prev, self._default)
+        ceil, floor = pf + self._up, pf - self._down
+        lo = np.minimum(np.maximum(floor, amin), amax)
+        hi = np.minimum(np.maximum(ceil, amin), amax)
+        override = np.zeros(len(prev), dtype=np.int8)
+        override |= np.where((known & (ceil < amin)).any(axis=1), 1, 0).astype(np.int8)
+        override |= np.where((known & (floor > amax)).any(axis=1), 2, 0).astype(np.int8)
+        if not known.all():
+            # No previous to ramp from: the channel's safe default, the value the shield can
+            # vouch for; the known channels keep their own ramps.
+            lo = np.where(known, lo, self._default)
+            hi = np.where(known, hi, self._default)
         if self._cap_binds:
             s = lo.sum(axis=1)
             over = s > self._total
@@ -253,7 +470,8 @@ class Shield:
                     (self._total - self._sum_amin) / (s[over] - self._sum_amin), 0.0, 1.0
                 )
                 lo[over] = amin + (lo[over] - amin) * theta[:, None]
-        return lo, hi
+                override[over] |= 4
+        return lo, hi, override
 
     def _verify(self, u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """(n,) bool: each row is finite and inside every bound (within TOLERANCE_MA)."""
@@ -266,37 +484,46 @@ class Shield:
     def project(
         self, proposed_ma: np.ndarray, previous_ma: np.ndarray
     ) -> tuple[np.ndarray, Interventions]:
-        """Project proposals into the limits; ``(applied_ma, interventions)``."""
+        """Project proposals into the limits; ``(applied_ma, interventions)``.
+
+        ``applied_ma`` is the caller's own array (the record keeps a read-only copy).
+        """
         if self._one:
             one = self._one_env(proposed_ma, previous_ma)
             if one is not None:
                 return self._project_one(*one)
-        p = np.array(proposed_ma, dtype=float, copy=True)
-        prev = np.array(previous_ma, dtype=float, copy=True)
+        p = _as_commands("proposed_ma", proposed_ma)
+        prev = _as_commands("previous_ma", previous_ma)
+        c = self.n_channels
+        if p.ndim == 0 and c == 1:
+            p = p.reshape(1, 1)
+        if prev.ndim == 0 and c == 1:
+            prev = prev.reshape(1, 1)
         if p.ndim == 1:
-            p, prev = p[None, :], prev.reshape(1, -1)
-        shape = (p.shape[0], self.n_channels)
+            p = p[None, :]
+        if prev.ndim == 1:
+            prev = prev.reshape(1, -1)
+        shape = (p.shape[0], c)
         if p.shape != shape or prev.shape != shape:
             raise ValueError(
-                f"proposed_ma and previous_ma must have shape (n_envs, {self.n_channels}), "
+                f"proposed_ma and previous_ma must have shape (n_envs, {c}), "
                 f"got {p.shape} and {prev.shape}"
             )
         n = shape[0]
         fallback = np.zeros(n, dtype=np.int8)
 
-        prev_ok = np.isfinite(prev).all(axis=1)
+        known = np.isfinite(prev)
+        prev_ok = known.all(axis=1)
+        lo, hi, override = self._bounds(prev, known)
         if not prev_ok.all():
-            # Unknown previous command: ramps cannot be honoured; absolute limits still are.
+            # An unknown previous command: that row takes the fallback, channel by channel.
             fallback[~prev_ok] = Fallback.PREVIOUS_NOT_FINITE
-            prev[~prev_ok] = self._default
-        lo, hi = self.bounds(prev)
-        if not prev_ok.all():
-            lo[~prev_ok], hi[~prev_ok] = self._amin, self._amax
+            prev = np.where(known, prev, self._default)
 
         p_ok = np.isfinite(p).all(axis=1)
         fallback[~p_ok & prev_ok] = Fallback.PROPOSAL_NOT_FINITE
         todo = p_ok & prev_ok
-        u = np.empty(shape)
+        u = np.full(shape, np.nan)
         if todo.all():
             u = self._solve(p, lo, hi, fallback, slice(None))
         elif todo.any():
@@ -323,8 +550,10 @@ class Shield:
             still = ~self._verify(fb, lo[bad], hi[bad])
             fb[still] = lo[bad][still]
             u[bad] = fb
-        record = Interventions(p, u, lo, hi, self._amin, self._amax, self._total, fallback)
-        return u, record
+        record = Interventions(
+            p, u, lo, hi, self._amin, self._amax, self._total, fallback, override
+        )
+        return u.copy(), record
 
     # ---- one env in Python floats -----------------------------------------------------
     def _one_env(self, proposed: object, previous: object) -> tuple[list, list] | None:
@@ -337,7 +566,9 @@ class Shield:
             return None
         if proposed.shape not in ((c,), (1, c)) or previous.shape not in ((c,), (1, c)):
             return None
-        return proposed.ravel().tolist(), previous.ravel().tolist()
+        return [float(x) for x in proposed.ravel().tolist()], [
+            float(x) for x in previous.ravel().tolist()
+        ]
 
     def _project_one(self, p: list, prev: list) -> tuple[np.ndarray, Interventions]:
         """:meth:`project` for one env (a device's case) in Python floats: the same bounds,
@@ -347,18 +578,28 @@ class Shield:
         amin, amax, up, down, default = self._lists
         total, rc = self._total, range(self.n_channels)
         fb = Fallback.NONE
-        prev_ok = all(math.isfinite(x) for x in prev)
+        known = [math.isfinite(x) for x in prev]
+        prev_ok = all(known)
+        pf = [prev[c] if known[c] else default[c] for c in rc]
+        ceil = [pf[c] + up[c] for c in rc]
+        floor = [pf[c] - down[c] for c in rc]
+        lo = [min(max(floor[c], amin[c]), amax[c]) for c in rc]
+        hi = [min(max(ceil[c], amin[c]), amax[c]) for c in rc]
+        ov = 0
+        if any(known[c] and ceil[c] < amin[c] for c in rc):
+            ov |= 1
+        if any(known[c] and floor[c] > amax[c] for c in rc):
+            ov |= 2
         if not prev_ok:
-            # Unknown previous command: ramps cannot be honoured; absolute limits still are.
-            fb, prev = Fallback.PREVIOUS_NOT_FINITE, default
-            lo, hi = list(amin), list(amax)
-        else:
-            lo = [min(max(prev[c] - down[c], amin[c]), amax[c]) for c in rc]
-            hi = [min(max(prev[c] + up[c], amin[c]), amax[c]) for c in rc]
-            s = sum(lo)
-            if self._cap_binds and s > total:
-                theta = min(max((total - self._sum_amin) / (s - self._sum_amin), 0.0), 1.0)
-                lo = [amin[c] + (lo[c] - amin[c]) * theta for c in rc]
+            # Unknown previous command: that channel is pinned to its safe default.
+            fb = Fallback.PREVIOUS_NOT_FINITE
+            lo = [lo[c] if known[c] else default[c] for c in rc]
+            hi = [hi[c] if known[c] else default[c] for c in rc]
+        s = sum(lo)
+        if self._cap_binds and s > total:
+            theta = min(max((total - self._sum_amin) / (s - self._sum_amin), 0.0), 1.0)
+            lo = [amin[c] + (lo[c] - amin[c]) * theta for c in rc]
+            ov |= 4
         if prev_ok and all(math.isfinite(x) for x in p):
             u = self._closed_form_one(p, lo, hi)
         else:
@@ -374,21 +615,21 @@ class Shield:
             bad = True
         u = [min(max(u[c], lo[c]), hi[c]) for c in rc]
         if bad:
-            f = self._closed_form_one(prev if self.fallback == "hold" else default, lo, hi)
+            f = self._closed_form_one(pf if self.fallback == "hold" else default, lo, hi)
             f = [min(max(f[c], lo[c]), hi[c]) for c in rc]
             u = f if self._verify_one(f, lo, hi) else list(lo)
-        applied = np.array([u])
         record = Interventions(
             np.array([p]),
-            applied,
+            np.array([u]),
             np.array([lo]),
             np.array([hi]),
             self._amin,
             self._amax,
             total,
             np.array([fb], dtype=np.int8),
+            np.array([ov], dtype=np.int8),
         )
-        return applied, record
+        return np.array([u]), record
 
     def _closed_form_one(self, p: list, lo: list, hi: list) -> list:
         """:func:`project_box_halfspace` on one row, in Python floats (the same steps)."""
@@ -396,13 +637,36 @@ class Shield:
         u = [min(max(p[c], lo[c]), hi[c]) for c in rc]
         if not sum(u) > total:
             return u
-        b = sorted([p[c] - hi[c] for c in rc] + [p[c] - lo[c] for c in rc])
-        g = [sum(min(max(p[c] - bk, lo[c]), hi[c]) for c in rc) for bk in b]
-        k = max(next((i for i, gi in enumerate(g) if gi <= total), 0), 1)
-        b0, b1, g0, g1 = b[k - 1], b[k], g[k - 1], g[k]
-        span = g0 - g1
-        nu = b0 + ((g0 - total) / span if span > 0 else 0.0) * (b1 - b0)
+        p = [max(p[c], lo[c]) for c in rc]
+        nu = 0.0
+        for _ in range(SHIFT_PASSES):
+            b0, b1, g0, g1 = self._bracket_one(p, lo, hi)
+            span = g0 - g1
+            nu = b0 + ((g0 - total) / span if span > 0 else 0.0) * (b1 - b0)
+            if not (abs(b0) > SHIFT_AT or abs(b1) > SHIFT_AT):
+                break
+            s = b1 if self._g_one(p, lo, hi, 0.5 * b0 + 0.5 * b1) > total else b0
+            p = [p[c] - s for c in rc]
         return [min(max(p[c] - nu, lo[c]), hi[c]) for c in rc]
+
+    @staticmethod
+    def _g_one(p: list, lo: list, hi: list, nu: float) -> float:
+        return sum(min(max(p[c] - nu, lo[c]), hi[c]) for c in range(len(p)))
+
+    def _bracket_one(self, p: list, lo: list, hi: list) -> tuple[float, float, float, float]:
+        """:func:`_bracket` on one row, in Python floats (the same bisection)."""
+        rc, total, g = range(len(p)), self._total, self._g_one
+        b = sorted([p[c] - hi[c] for c in rc] + [p[c] - lo[c] for c in rc])
+        left, right = 0, len(b) - 1
+        while right - left > 1:
+            mid = (left + right) // 2
+            if g(p, lo, hi, b[mid]) > total:
+                left = mid
+            else:
+                right = mid
+        k = max(right, 1)
+        b0, b1 = b[k - 1], b[k]
+        return b0, b1, g(p, lo, hi, b0), g(p, lo, hi, b1)
 
     def _verify_one(self, u: list, lo: list, hi: list) -> bool:
         """:meth:`_verify` on one row (NaN fails every comparison)."""
@@ -413,12 +677,13 @@ class Shield:
         self, p: np.ndarray, lo: np.ndarray, hi: np.ndarray, fallback: np.ndarray, rows
     ) -> np.ndarray:
         """Solve the projection for finite rows; marks solver failures in ``fallback``."""
-        if self._solver is None:
+        solver = self._solver
+        if solver is None:
             if not self._cap_binds:
                 return np.minimum(np.maximum(p, lo), hi)
             return project_box_halfspace(p, lo, hi, self._total)
         try:
-            u, ok = self._solver.solve(p, lo, hi)
+            u, ok = solver.solve(p, lo, hi)
         except Exception:  # noqa: BLE001 - any solver failure must end in the fallback
             idx = np.arange(len(fallback))[rows]
             fallback[idx] = Fallback.SOLVER_ERROR

@@ -13,52 +13,135 @@ from typing import Any, Literal, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
-from safety.shield import CONSTRAINTS, TOLERANCE_MA, Fallback, Shield
+from safety.limits import LimitsError
+from safety.shield import CONSTRAINTS, REASONS, Fallback, Shield, _as_commands
 
 INTERVENTION_COST_NAME = "shield_intervention"
 
+INPUT_REASONS = (*REASONS, "dtype_hold")
+"""The reasons of :data:`safety.shield.REASONS`, and one more at the env's input: the env's
+action dtype could not carry the shield's command inside every limit, so the command the
+patient last received was held (:func:`deliver`)."""
 
-def _step_record(rec, i: int) -> dict[str, Any]:
+
+def deliver(
+    applied: np.ndarray,
+    dtype: Any,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    total: float,
+    previous: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(command, held)``: the shield's rows ``applied`` (n, C) in the env's action dtype,
+    such that the float64 value of what the env receives satisfies ``lower <= v <= upper``
+    and ``sum(v) <= total`` exactly; ``held`` (n,) marks rows where no such value was found
+    near ``applied`` and ``previous`` (what the env last received, in its dtype) is repeated.
+
+    Casting to float32 rounds to the nearest float32, which may lie one ulp outside a bound
+    (2.3 mA is 2.29999995 in float32, but 0.1 is 0.100000001), and the rounded channels may
+    sum to more than the cap: entries outside a bound step one ulp inside, and where the sum
+    is over, the channels that can step one ulp down do, for a few rounds. ``previous`` is
+    always a feasible answer when the shield's bounds came from it (its ramp box holds it, and
+    a cap it met is met again), so the guarantee holds at the env's input for every dtype.
+    """
+    dt = np.dtype(dtype)
+    u = np.atleast_2d(np.asarray(applied, dtype=np.float64))
+    held = np.zeros(len(u), dtype=bool)
+    if dt == np.float64:
+        return u.copy(), held
+    v = u.astype(dt)
+    with np.errstate(over="ignore", invalid="ignore"):
+        w = v.astype(np.float64)
+        down, up = np.asarray(-np.inf, dtype=dt), np.asarray(np.inf, dtype=dt)
+        hi = w > upper
+        if hi.any():
+            v[hi] = np.nextafter(v[hi], down)
+        lo = v.astype(np.float64) < lower
+        if lo.any():
+            v[lo] = np.nextafter(v[lo], up)
+        for _ in range(4):
+            over = v.astype(np.float64).sum(axis=1) > total
+            if not over.any():
+                break
+            step = np.nextafter(v, down)
+            can = over[:, None] & (step.astype(np.float64) >= lower)
+            v[can] = step[can]
+        w = v.astype(np.float64)
+        ok = (w >= lower).all(axis=1) & (w <= upper).all(axis=1) & (w.sum(axis=1) <= total)
+    if not ok.all():
+        held = ~ok
+        v[held] = np.atleast_2d(np.asarray(previous)).astype(dt)[held]
+    return v, held
+
+
+def _action_dtype(space: Any) -> np.dtype:
+    """The env's action dtype (float64 when it declares none); only floats carry amplitudes."""
+    dt = np.dtype(getattr(space, "dtype", None) or np.float64)
+    if dt.kind != "f":
+        raise LimitsError(
+            "action_space.dtype", str(dt), "a floating dtype (float16, float32 or float64)"
+        )
+    return dt
+
+
+def _initial_delivered(shield: Shield, initial: np.ndarray, dt: np.dtype) -> np.ndarray:
+    """The command before the first step, in the env's dtype, or LimitsError at construction
+    when the dtype cannot carry any command inside the limits."""
+    lim = shield.limits
+    lo, hi = np.asarray(lim.lower_ma, float), np.asarray(lim.upper_ma, float)
+    for i in range(shield.n_channels):
+        x = np.asarray(lo[i]).astype(dt)
+        if float(x) < lo[i]:
+            x = np.nextafter(x, np.asarray(np.inf, dtype=dt))
+        if not float(x) <= hi[i]:
+            field = "amplitude_ma" if shield.n_channels == 1 else f"amplitude_ma[{i}]"
+            raise LimitsError(
+                field,
+                [float(lo[i]), float(hi[i])],
+                f"a window holding at least one {dt} value, the env's action dtype (or an "
+                "env whose action space is float64)",
+            )
+    v, held = deliver(initial[None], dt, lo, hi, lim.total_ma, np.full((1, len(lo)), np.nan))
+    if held[0]:
+        raise LimitsError(
+            "safe_default_ma",
+            initial.tolist(),
+            f"a command the env's action dtype {dt} can carry inside every window and under "
+            f"the total-current cap {lim.total_ma:g} mA (or an env whose action space is float64)",
+        )
+    return v[0].astype(np.float64)
+
+
+def _step_record(rec, i: int, delivered: np.ndarray, held: bool) -> dict[str, Any]:
     fb = Fallback(int(rec.fallback[i]))
     dist = rec.distance
-    intervened = bool(fb != Fallback.NONE or dist[i] > TOLERANCE_MA)
+    intervened = bool(rec.intervened[i] or held)
     # Which constraints bind matters only when the shield changed something (saves ~40 us).
     active = rec.active[i].copy() if intervened else np.zeros(len(CONSTRAINTS), dtype=bool)
+    reasons = rec.reasons(i) + (["dtype_hold"] if held else []) if intervened else []
     return {
         "intervened": intervened,
         "distance_ma": float(dist[i]),
         "proposed": rec.proposed[i].copy(),
-        "applied": rec.applied[i].copy(),
+        "applied": delivered.copy(),
         "active": active,
         "fallback": None if fb == Fallback.NONE else fb.name.lower(),
+        "reasons": reasons,
     }
 
 
-def cast_within(
-    applied: np.ndarray, dtype: Any, lower: np.ndarray, upper: np.ndarray
-) -> np.ndarray:
-    """``applied`` in the env's action dtype, rounded toward the inside of [lower, upper].
-
-    Casting to float32 can round a command at its bound one ulp outside it (2.3 mA is
-    2.29999995 in float32, but 0.1 is 0.100000001): nudge any such entry back inside.
-    """
-    out = np.asarray(applied).astype(dtype)
-    if out.dtype.kind != "f" or out.dtype == np.float64:
-        return out
-    hi = out.astype(np.float64) > upper
-    lo = out.astype(np.float64) < lower
-    if hi.any():
-        out[hi] = np.nextafter(out[hi], np.asarray(-np.inf, dtype=out.dtype))
-    if lo.any():
-        out[lo] = np.nextafter(out[lo], np.asarray(np.inf, dtype=out.dtype))
-    return out
-
-
-def _cost_value(kind: str, rec) -> np.ndarray:
+def intervention_cost(kind: str, rec, held: np.ndarray | None = None) -> np.ndarray:
+    """(n,): the intervention-cost channel. "indicator": 1 where the command departed.
+    "distance": the projection distance d, linear up to the window's diagonal D and
+    logarithmic beyond (D + log(1 + d - D)), plus 1 on a fallback: monotone in d and finite
+    for every proposal (a non-finite proposal costs as much as the largest finite one)."""
+    held = np.zeros(len(rec.fallback), bool) if held is None else held
     if kind == "indicator":
-        return rec.intervened.astype(float)
-    d = rec.distance
-    return np.where(np.isfinite(d), d, 0.0) + (rec.fallback != 0)
+        return (rec.intervened | held).astype(float)
+    diag = float(np.sqrt(np.sum((rec.window_upper - rec.window_lower) ** 2)))
+    d = np.where(np.isfinite(rec.distance), rec.distance, np.finfo(float).max)
+    cost = np.where(d <= diag, d, diag + np.log1p(np.maximum(d - diag, 0.0)))
+    return cost + ((rec.fallback != 0) | held)
 
 
 def _initial_command(
@@ -91,8 +174,12 @@ class ShieldWrapper(gym.Wrapper):
     ) -> None:
         super().__init__(env)
         self.shield, self.intervention_cost = shield, intervention_cost
-        self._initial = _initial_command(shield, initial_ma, intervention_cost)
+        self._dtype = _action_dtype(env.action_space)
+        self._initial = _initial_delivered(
+            shield, _initial_command(shield, initial_ma, intervention_cost), self._dtype
+        )
         self.previous_ma = self._initial.copy()
+        """What the env last received (float64 of its dtype): ramps are measured from it."""
         if intervention_cost is not None:
             names = list(env.metadata.get("cost_names", []))
             self.metadata = {**env.metadata, "cost_names": [*names, INTERVENTION_COST_NAME]}
@@ -102,19 +189,18 @@ class ShieldWrapper(gym.Wrapper):
         return self.env.reset(**kwargs)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        applied, rec = self.shield.project(
-            np.asarray(action, dtype=float).reshape(1, -1), self.previous_ma.reshape(1, -1)
+        prev = self.previous_ma.reshape(1, -1)
+        applied, rec = self.shield.project(_as_commands("action", action).reshape(1, -1), prev)
+        sent, held = deliver(
+            applied, self._dtype, rec.lower, rec.upper, self.shield.limits.total_ma, prev
         )
-        self.previous_ma = applied[0].copy()
-        dtype = getattr(self.env.action_space, "dtype", np.float64)
-        obs, reward, terminated, truncated, info = self.env.step(
-            cast_within(applied[0], dtype, rec.lower[0], rec.upper[0])
-        )
+        self.previous_ma = sent[0].astype(np.float64)
+        obs, reward, terminated, truncated, info = self.env.step(sent[0])
         info = dict(info)
-        info["shield"] = _step_record(rec, 0)
+        info["shield"] = _step_record(rec, 0, self.previous_ma, bool(held[0]))
         if self.intervention_cost is not None:
             base = np.asarray(info.get("cost", np.zeros(0)), dtype=float).reshape(-1)
-            info["cost"] = np.append(base, _cost_value(self.intervention_cost, rec)[0])
+            info["cost"] = np.append(base, intervention_cost(self.intervention_cost, rec, held)[0])
         return obs, reward, terminated, truncated, info
 
 
@@ -136,8 +222,12 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
     ) -> None:
         super().__init__(env)
         self.shield, self.intervention_cost = shield, intervention_cost
-        self._initial = _initial_command(shield, initial_ma, intervention_cost)
+        self._dtype = _action_dtype(env.single_action_space)
+        self._initial = _initial_delivered(
+            shield, _initial_command(shield, initial_ma, intervention_cost), self._dtype
+        )
         self.previous_ma = np.tile(self._initial, (self.num_envs, 1))
+        """What each env last received (float64 of its dtype): ramps are measured from it."""
         if intervention_cost is not None:
             names = list(env.metadata.get("cost_names", []))
             self.metadata = {**env.metadata, "cost_names": [*names, INTERVENTION_COST_NAME]}
@@ -147,16 +237,23 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
         return self.env.reset(**kwargs)
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
-        acts = np.asarray(actions, dtype=float).reshape(self.num_envs, -1)
+        acts = _as_commands("actions", actions).reshape(self.num_envs, -1)
         applied, rec = self.shield.project(acts, self.previous_ma)
-        dtype = getattr(self.env.single_action_space, "dtype", np.float64)
-        obs, reward, terminated, truncated, info = self.env.step(
-            cast_within(applied, dtype, rec.lower, rec.upper)
+        sent, held = deliver(
+            applied,
+            self._dtype,
+            rec.lower,
+            rec.upper,
+            self.shield.limits.total_ma,
+            self.previous_ma,
         )
+        received = sent.astype(np.float64)
+        obs, reward, terminated, truncated, info = self.env.step(sent)
         done = np.asarray(terminated) | np.asarray(truncated)
-        self.previous_ma = np.where(done[:, None], self._initial, applied)
+        self.previous_ma = np.where(done[:, None], self._initial, received)
         info = dict(info)
-        intervened = rec.intervened
+        intervened = rec.intervened | held
+        reasons = np.concatenate([rec.reason_flags, held[:, None]], axis=1)
         info["shield"] = {
             "intervened": intervened,
             "distance_ma": rec.distance,
@@ -164,11 +261,12 @@ class VectorShieldWrapper(gym.vector.VectorWrapper):
             "active": rec.active
             if intervened.any()
             else np.zeros((self.num_envs, len(CONSTRAINTS)), bool),
-            "applied": applied,
+            "reasons": reasons,
+            "applied": received,
         }
         if self.intervention_cost is not None:
             base = np.asarray(info.get("cost", np.zeros((self.num_envs, 0))), dtype=float)
             base = base.reshape(self.num_envs, -1)
-            extra = _cost_value(self.intervention_cost, rec)[:, None]
+            extra = intervention_cost(self.intervention_cost, rec, held)[:, None]
             info["cost"] = np.concatenate([base, extra], axis=1)
         return obs, reward, terminated, truncated, info

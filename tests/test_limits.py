@@ -147,3 +147,56 @@ def test_any_user_input_either_builds_valid_limits_or_raises_limits_error(data):
     top = lim.upper_ma > 0
     assert np.all(lim.shannon_k()[top] <= lim.shannon_k_limit + 1e-9)
     assert lim.shannon_k_limit < 1.85 and np.isfinite(lim.total_ma)
+
+
+def test_the_limits_keep_their_own_copy_of_what_the_caller_gave():
+    window = [[0.0, 1.0], [0.0, 2.0]]
+    defaults = np.array([0.5, 0.5])
+    lim = StimulationLimits(n_channels=2, amplitude_ma=window, safe_default_ma=defaults)
+    window[0][1] = 9.0  # the caller reuses their list and array afterwards
+    defaults[0] = 0.9
+    assert lim.as_dict()["amplitude_ma"] == [[0.0, 1.0], [0.0, 2.0]]
+    assert lim.as_dict()["safe_default_ma"] == [0.5, 0.5]
+    assert np.array_equal(lim.upper_ma, [1.0, 2.0])
+    assert StimulationLimits(**lim.as_dict()) == lim
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"total_current_ma": True}, "total_current_ma"),
+        ({"amplitude_ma": (0.0, True)}, "amplitude_ma"),
+        ({"pulse_width_us": 60 + 0j}, "pulse_width_us"),
+        ({"ramp_up_ma_per_s": [True]}, "ramp_up_ma_per_s"),
+        ({"impedance_ohm": True}, "impedance_ohm"),
+    ],
+)
+def test_booleans_and_complex_numbers_are_not_numbers_here(kwargs, field):
+    with pytest.raises(LimitsError) as err:
+        StimulationLimits(**kwargs)
+    assert err.value.field == field
+
+
+def test_numpy_scalars_are_numbers():
+    lim = StimulationLimits(
+        total_current_ma=np.float32(2.5),
+        shannon_k_limit=np.float64(1.7),
+        charge_density_limit_uc_cm2=np.float32(25.0),
+        impedance_ohm=np.int64(900),
+        n_channels=np.int64(1),
+    )
+    assert lim.total_ma == pytest.approx(2.5) and lim.n_channels == 1
+    assert isinstance(lim.n_channels, int)
+
+
+def test_a_window_exactly_at_the_charge_density_limit_is_allowed():
+    # The top at the bound, 30 uC/cm^2 x 0.0613 cm^2 / 210 us: Q/A rounds to 30.000000000000004.
+    top = 30.0 * 0.0613 / 0.21
+    lim = StimulationLimits(amplitude_ma=(0, top), pulse_width_us=210, contact_area_cm2=0.0613)
+    assert lim.upper_ma[0] == pytest.approx(top)
+
+
+def test_a_refused_window_names_the_pulse_width_and_the_contact_area_that_set_the_bound():
+    with pytest.raises(LimitsError) as err:
+        StimulationLimits(amplitude_ma=(0, 20.5), pulse_width_us=90, contact_area_cm2=0.06)
+    assert "pulse_width_us = 90" in str(err.value) and "contact_area_cm2 = 0.06" in str(err.value)

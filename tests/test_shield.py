@@ -7,7 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from safety import Fallback, ReferenceShield, Shield, StimulationLimits
+from safety import Fallback, LimitsError, ReferenceShield, Shield, StimulationLimits
 from safety.shield import TOLERANCE_MA
 
 WILD = st.one_of(
@@ -327,3 +327,193 @@ def test_a_wrong_one_env_projection_is_caught_and_gives_the_fallback(monkeypatch
     assert rec.fallback[0] == Fallback.OUTPUT_VIOLATES_LIMITS and len(calls) == 2
     assert np.array_equal(u[0], prev)
     assert_within_hard_limits(lim, 0.02, prev[None], u)
+
+
+# ---- issue 16: faults per channel, override records, huge inputs, shared state, types ----
+
+
+def test_an_unknown_channel_goes_to_its_safe_default_and_the_known_ones_keep_their_ramps():
+    lim = StimulationLimits(
+        n_channels=2, amplitude_ma=(0, 3), safe_default_ma=(2.5, 0.0), ramp_up_ma_per_s=5.0
+    )
+    for mode in ("hold", "ramp_to_default"):
+        u, rec = Shield(lim, 0.01, fallback=mode).project(
+            np.array([[2.0, 1.0]]), np.array([[0.0, np.nan]])
+        )
+        # Channel 0 was known at 0 mA: at most one ramp step (0.05 mA) from it, never 2.5.
+        assert 0.0 <= u[0, 0] <= 0.05 + TOLERANCE_MA
+        assert u[0, 1] == pytest.approx(0.0)  # channel 1's safe default
+        assert rec.fallback[0] == Fallback.PREVIOUS_NOT_FINITE
+        assert "previous_not_finite" in rec.records()[0]["reasons"]
+    # Holding, the known channel keeps exactly what it had; ramping, it moves one step.
+    u, _ = Shield(lim, 0.01, fallback="hold").project([[2.0, 1.0]], [[0.7, np.nan]])
+    assert u[0, 0] == pytest.approx(0.7)
+    u, _ = Shield(lim, 0.01, fallback="ramp_to_default").project([[2.0, 1.0]], [[0.7, np.nan]])
+    assert u[0, 0] == pytest.approx(0.75)
+
+
+@pytest.mark.parametrize(
+    ("window", "cap", "prev", "proposal", "reason"),
+    [
+        ((1.5, 3.0), None, (0.0,), (1.5,), "window_over_ramp_up"),  # a raised floor
+        ((0.0, 2.0), None, (3.0,), (2.0,), "window_over_ramp_down"),  # a lowered top
+        ((0.0, 3.0), 2.0, (2.0, 2.0), (1.0, 1.0), "cap_over_ramp_down"),  # a lowered cap
+    ],
+)
+def test_an_override_forced_by_a_limit_change_is_recorded_with_its_reason(
+    window, cap, prev, proposal, reason
+):
+    # The proposal equals what the shield applies, so the distance is 0: the departure is
+    # from the ramp, and it must still be recorded.
+    n = len(prev)
+    lim = StimulationLimits(
+        n_channels=n, amplitude_ma=window, total_current_ma=cap, ramp_down_ma_per_s=1.0
+    )
+    for proposed, previous in ((np.array(proposal), np.array(prev)), (list(proposal), [prev])):
+        u, rec = Shield(lim, 0.01).project(proposed, previous)
+        assert np.allclose(u[0], proposal)
+        assert rec.intervened[0] and rec.count == 1
+        (record,) = rec.records()
+        assert reason in record["reasons"] and record["fallback"] is None
+
+
+def test_huge_finite_proposals_are_projected_not_replaced_by_the_fallback():
+    lim = StimulationLimits(
+        n_channels=2, amplitude_ma=(0, 3), total_current_ma=4.0, ramp_up_ma_per_s=1e4
+    )
+    for proposed in (np.array([1e17, 1e17]), [[1e17, 1e17]]):
+        u, rec = Shield(lim, 0.01).project(proposed, np.array([[0.0, 0.0]]))
+        assert np.allclose(u, [[2.0, 2.0]]) and rec.fallback[0] == Fallback.NONE
+    lim7 = StimulationLimits(
+        n_channels=7, amplitude_ma=(0, 3), total_current_ma=10.0, ramp_up_ma_per_s=1e4
+    )
+    p = 1e29 * (1.0 + np.arange(7) * 2e-16)
+    u, rec = Shield(lim7, 0.01).project(p, np.zeros(7))
+    assert rec.fallback[0] == Fallback.NONE
+    assert np.allclose(u[0], _exact_projection(p, np.zeros(7), np.full(7, 3.0), 10.0), atol=1e-9)
+
+
+def _exact_projection(p, lo, hi, total):
+    """The projection in exact rational arithmetic (an independent statement of it)."""
+    from fractions import Fraction as F
+
+    p, lo, hi, total = [F(x) for x in p], [F(x) for x in lo], [F(x) for x in hi], F(total)
+
+    def g(nu):
+        return sum(min(max(x - nu, a), b) for x, a, b in zip(p, lo, hi, strict=True))
+
+    if g(F(0)) <= total:
+        return [float(min(max(x, a), b)) for x, a, b in zip(p, lo, hi, strict=True)]
+    kinks = sorted(
+        {x - b for x, b in zip(p, hi, strict=True)} | {x - a for x, a in zip(p, lo, strict=True)}
+    )
+    for b0, b1 in zip(kinks, kinks[1:], strict=False):
+        g0, g1 = g(b0), g(b1)
+        if g0 >= total >= g1:
+            nu = b0 if g0 == g1 else b0 + (g0 - total) / (g0 - g1) * (b1 - b0)
+            return [float(min(max(x - nu, a), b)) for x, a, b in zip(p, lo, hi, strict=True)]
+    raise AssertionError("no root")
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.data(), n=st.integers(1, 12), exponent=st.floats(-2, 308))
+def test_the_closed_form_is_the_exact_projection_for_every_finite_proposal(data, n, exponent):
+    lows = data.draw(st.lists(st.floats(0, 1), min_size=n, max_size=n))
+    widths = data.draw(st.lists(st.floats(0, 3), min_size=n, max_size=n))
+    lo, hi = np.array(lows), np.array(lows) + np.array(widths)
+    total = float(lo.sum() + data.draw(st.floats(0, 1)) * (hi - lo).sum())
+    from fractions import Fraction
+
+    while sum(Fraction(x) for x in lo) > total:  # the shield keeps sum(lo) <= total exactly
+        total = math.nextafter(total, math.inf)
+    # Proposals near one huge scale, a few ulps apart, some negative or moderate.
+    base = 10.0**exponent
+    jitter = data.draw(st.lists(st.integers(-8, 8), min_size=n, max_size=n))
+    p = np.array([base * (1 + 2.2e-16 * j) for j in jitter])
+    sign = data.draw(st.lists(st.sampled_from([1.0, 1.0, -1.0]), min_size=n, max_size=n))
+    p = p * np.array(sign)
+    from safety.shield import project_box_halfspace
+
+    u = project_box_halfspace(p[None].copy(), lo[None], hi[None], total)[0]
+    assert np.max(np.abs(u - _exact_projection(p, lo, hi, total))) <= 1e-9
+
+
+def test_the_distance_grows_with_the_proposal_and_never_overflows():
+    lim = StimulationLimits(n_channels=2, amplitude_ma=(0, 3), ramp_up_ma_per_s=1e4)
+    sh = Shield(lim, 0.01)
+    d = [sh.project([[x, x]], [[0.0, 0.0]])[1].distance[0] for x in (1e10, 1e155, 1e300, 1e308)]
+    assert all(np.isfinite(d)) and d == sorted(d) and d[2] == pytest.approx(np.sqrt(2) * 1e300)
+
+
+def test_the_limits_the_shield_enforces_cannot_change_behind_the_audit():
+    lim = StimulationLimits(n_channels=2, amplitude_ma=(0, 3))
+    sh = Shield(lim, 0.01)
+    for name, value in (("limits", StimulationLimits(amplitude_ma=(0, 9))), ("dt_s", 1.0)):
+        with pytest.raises(AttributeError, match="fixed at construction"):
+            setattr(sh, name, value)
+    assert sh.dt_s == 0.01 and sh.limits is lim
+
+
+def test_the_returned_command_is_the_callers_own_array():
+    sh = Shield(StimulationLimits(n_channels=2, amplitude_ma=(0, 3)), 0.01)
+    for proposed, previous in ((np.array([5.0, 5.0]), np.zeros(2)), ([[5.0, 5.0]], [[0, 0]])):
+        u, rec = sh.project(proposed, previous)
+        kept = rec.applied.copy()
+        u[0, 0] = 99.0  # the caller may write to its array; the record must not change
+        assert np.array_equal(rec.applied, kept)
+        with pytest.raises(ValueError):
+            rec.applied[0, 0] = 99.0
+
+
+def test_the_osqp_path_is_safe_to_share_between_threads():
+    import threading
+
+    lim = StimulationLimits(n_channels=4, amplitude_ma=(0, 3), total_current_ma=5.0)
+    osqp, ref = Shield(lim, 0.02, method="osqp"), Shield(lim, 0.02)
+    rng = np.random.default_rng(7)
+    work = [(rng.uniform(-2, 5, (1, 4)), rng.uniform(0, 1.2, (1, 4))) for _ in range(1500)]
+    bad: list[int] = []
+
+    def run(chunk):
+        for p, prev in chunk:
+            u, rec = osqp.project(p, prev)
+            if rec.fallback[0] != 0 or np.max(np.abs(u - ref.project(p, prev)[0])) > 1e-6:
+                bad.append(1)
+
+    threads = [threading.Thread(target=run, args=(work[i::2],)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not bad
+
+
+def test_the_closed_form_needs_memory_linear_in_the_channels():
+    import tracemalloc
+
+    lim = StimulationLimits(n_channels=256, amplitude_ma=(0, 3), total_current_ma=100.0)
+    sh = Shield(lim, 0.02)
+    rng = np.random.default_rng(0)
+    p, prev = rng.uniform(0, 6, (256, 256)), rng.uniform(0, 0.4, (256, 256))
+    tracemalloc.start()
+    u, rec = sh.project(p, prev)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert np.all(rec.fallback == 0)
+    # 256 x 256 float64 is 0.5 MB; the O(C^2) temporaries of a row took 268 MB a call.
+    assert peak < 40e6, peak
+
+
+def test_strict_types_for_the_period_and_the_proposals():
+    lim = StimulationLimits()
+    with pytest.raises(LimitsError, match="dt_s"):
+        Shield(lim, True)
+    assert Shield(lim, np.float32(0.01)).dt_s == pytest.approx(0.01)
+    sh = Shield(lim, 0.01)
+    for bad in (1 + 2j, np.array([1 + 0j]), np.array([True]), True):
+        with pytest.raises(TypeError, match="not allowed"):
+            sh.project(bad, 0.0)
+    u, _ = sh.project(2.0, 1.99)  # one channel: a number is one env's proposal
+    assert u.shape == (1, 1) and u[0, 0] == pytest.approx(2.0)
+    u, _ = sh.project(np.float32(0.5), np.float64(0.49))
+    assert u[0, 0] == pytest.approx(0.5)

@@ -101,10 +101,58 @@ def test_vector_wrapper_shields_every_env():
 
 
 def test_float32_actions_are_rounded_toward_the_inside_of_the_limits():
-    from safety.wrappers import cast_within
+    from safety.wrappers import deliver
 
     applied = np.array([0.1, 2.3, 1.0])
-    out = cast_within(applied, np.float32, np.array([0.1, 0.0, 0.0]), np.array([3.0, 2.3, 3.0]))
-    assert out.dtype == np.float32
+    out, held = deliver(
+        applied, np.float32, np.array([0.1, 0.0, 0.0]), np.array([3.0, 2.3, 3.0]), 9.0, applied
+    )
+    out = out[0]
+    assert out.dtype == np.float32 and not held.any()
     assert float(out[0]) >= 0.1 and float(out[1]) <= 2.3 and float(out[2]) == 1.0
     assert abs(float(out[0]) - 0.1) < 1e-6 and abs(float(out[1]) - 2.3) < 1e-6
+
+
+def test_the_distance_cost_grows_with_the_proposal_and_stays_finite():
+    env = ShieldWrapper(_Recorder(), _shield(), intervention_cost="distance")
+    costs = []
+    for x in (1.0, 10.0, 1e3, 1e155, 1e200, 1e300, 1.7e308, np.inf, np.nan):
+        env.reset(seed=0)
+        _, _, _, _, info = env.step(np.array([x, x]))
+        costs.append(float(info["cost"][-1]))
+    assert all(np.isfinite(costs)), costs
+    finite = costs[:7]
+    assert finite == sorted(finite) and finite[3] > finite[2], costs  # monotone, not 0 at 1e155
+    # Below the window's diagonal the cost is the distance itself (nothing changed there).
+    assert costs[0] == pytest.approx(np.sqrt(2) * (1.0 - 0.1))
+
+
+def test_the_env_is_measured_from_what_it_received_not_from_the_float64_command():
+    class _F32(_Recorder):
+        def __init__(self):
+            super().__init__()
+            self.action_space = spaces.Box(0.0, 3.0, shape=(3,), dtype=np.float32)
+
+    lim = StimulationLimits(
+        n_channels=3, amplitude_ma=(0, 3), total_current_ma=2.9, ramp_up_ma_per_s=5.0
+    )
+    env = ShieldWrapper(_F32(), Shield(lim, 0.01))
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    prev = np.zeros(3)
+    for _ in range(3000):
+        _, _, _, _, info = env.step(rng.uniform(-0.5, 3.5, 3))
+        got = env.unwrapped.received[-1].astype(np.float64)
+        assert got.dtype == np.float64 and np.array_equal(got, info["shield"]["applied"])
+        assert got.sum() <= 2.9 and np.all(got >= 0) and np.all(got <= 3)
+        assert np.all(got - prev <= 0.05 + 1e-12) and np.all(prev - got <= 0.1 + 1e-12)
+        assert np.array_equal(env.previous_ma, got)
+        prev = got
+
+
+def test_booleans_and_complex_actions_are_refused():
+    env = ShieldWrapper(_Recorder(), _shield())
+    env.reset(seed=0)
+    for bad in (np.array([True, False]), np.array([1 + 1j, 0.0])):
+        with pytest.raises(TypeError, match="not allowed"):
+            env.step(bad)

@@ -1,9 +1,13 @@
 """Neuromodulation environments: one patient (`NeuromodEnv`) or a cohort (`NeuromodVectorEnv`).
 
 Action: stimulation amplitude per channel in mA, a ``Box`` in physical units (the limits'
-window). Made through ``gymnasium.make`` / ``make_vec``, every action first passes
+window), float64 by default: the patient models compute in float64, so the shield's command
+reaches the patient unrounded (``action_dtype="float32"`` gives a float32 box, and the
+shield wrapper then rounds every command inside the limits, see :func:`safety.wrappers.deliver`).
+Made through ``gymnasium.make`` / ``make_vec``, every action first passes
 :class:`safety.ShieldWrapper` / :class:`safety.VectorShieldWrapper` with the task's
 :class:`~safety.StimulationLimits`; the bare env clips to the window as a last resort only.
+``info["applied_ma"]`` is what the patient model received this period.
 
 Observation (float32, never NaN; see :class:`neuromod.loop.PatientLoop`): the Kalman
 biomarker level and its standard deviation (relative to the untreated measured level), the
@@ -43,13 +47,21 @@ def _sensor(sensor: patient_models.Sensor | dict | None) -> patient_models.Senso
     return patient_models.Sensor(**sensor)
 
 
-def _spaces(loop: PatientLoop) -> tuple[spaces.Box, spaces.Box]:
-    lim = loop.limits
-    act = spaces.Box(
-        low=np.asarray(lim.lower_ma, np.float32),
-        high=np.asarray(lim.upper_ma, np.float32),
-        dtype=np.float32,
-    )
+ACTION_DTYPES = ("float64", "float32", "float16")
+
+
+def _spaces(loop: PatientLoop, action_dtype: str = "float64") -> tuple[spaces.Box, spaces.Box]:
+    if action_dtype not in ACTION_DTYPES:
+        raise ValueError(
+            f"action_dtype: {action_dtype!r} is not allowed (allowed: {', '.join(ACTION_DTYPES)})"
+        )
+    lim, dt = loop.limits, np.dtype(action_dtype)
+    # The box's float bounds rounded inside the window (a float32 box must not promise more).
+    low = np.asarray(lim.lower_ma, float).astype(dt)
+    high = np.asarray(lim.upper_ma, float).astype(dt)
+    low = np.where(low.astype(float) < lim.lower_ma, np.nextafter(low, dt.type(np.inf)), low)
+    high = np.where(high.astype(float) > lim.upper_ma, np.nextafter(high, dt.type(-np.inf)), high)
+    act = spaces.Box(low=np.minimum(low, high), high=high, dtype=dt)
     obs = spaces.Box(-OBS_BOUND, OBS_BOUND, shape=(loop.obs_dim,), dtype=np.float32)
     return act, obs
 
@@ -73,6 +85,7 @@ class NeuromodEnv(gym.Env):
         scoring: Scoring | None = None,
         calibration_s: float = 40.0,
         model_overrides: dict | None = None,
+        action_dtype: str = "float64",
     ) -> None:
         self.loop = PatientLoop(
             model,
@@ -87,7 +100,7 @@ class NeuromodEnv(gym.Env):
             calibration_s=calibration_s,
             model_overrides=model_overrides,
         )
-        self.action_space, self.observation_space = _spaces(self.loop)
+        self.action_space, self.observation_space = _spaces(self.loop, action_dtype)
         self.dt = self.loop.dt_s
         self.max_steps = max(1, int(round(episode_s / self.dt)))
         self._t = 0
@@ -138,6 +151,7 @@ class NeuromodVectorEnv(VectorEnv):
         scoring: Scoring | None = None,
         calibration_s: float = 40.0,
         model_overrides: dict | None = None,
+        action_dtype: str = "float64",
     ) -> None:
         self.loop = PatientLoop(
             model,
@@ -153,7 +167,7 @@ class NeuromodVectorEnv(VectorEnv):
             model_overrides=model_overrides,
         )
         self.num_envs = num_envs
-        self.single_action_space, self.single_observation_space = _spaces(self.loop)
+        self.single_action_space, self.single_observation_space = _spaces(self.loop, action_dtype)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
         self.observation_space = gym.vector.utils.batch_space(
             self.single_observation_space, num_envs

@@ -280,6 +280,20 @@ def _nan(v: Any) -> float:
     return float("nan") if v is None else float(v)
 
 
+REASON_LABELS = {
+    "proposal_not_finite": "fallback: proposal_not_finite",
+    "previous_not_finite": "fallback: previous_not_finite",
+    "solver_error": "fallback: solver_error",
+    "solver_status": "fallback: solver_status",
+    "output_violates_limits": "fallback: output_violates_limits",
+    "window_over_ramp_up": "window over ramp-up (limit change)",
+    "window_over_ramp_down": "window over ramp-down (limit change)",
+    "cap_over_ramp_down": "cap over ramp floors",
+    "dtype_hold": "held: the env's dtype cannot carry it",
+}
+"""How the report names each reason the shield records (safety.wrappers.INPUT_REASONS)."""
+
+
 def _why(proposed: np.ndarray, limits: StimulationLimits | None) -> str:
     """An intervention without fallback, named by the limit the proposal broke."""
     if limits is None or not np.all(np.isfinite(proposed)):
@@ -323,7 +337,13 @@ def _scan_mcap(
             d = m.get("distance_ma")
             if d is not None:
                 ev.distances_ma.append(float(d))
-            if m.get("fallback"):
+            if m.get("reasons"):  # the shield's own record of why (logs since it existed)
+                for r in m["reasons"]:
+                    if r == "projection":  # named by the limit the proposal broke
+                        ev.reasons[_why(np.asarray(proposed), limits)] += 1
+                    else:
+                        ev.reasons[REASON_LABELS.get(r, r)] += 1
+            elif m.get("fallback"):
                 ev.reasons[f"fallback: {m['fallback']}"] += 1
             else:
                 ev.reasons[_why(np.asarray(proposed), limits)] += 1

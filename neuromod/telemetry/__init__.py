@@ -103,8 +103,13 @@ class RunRecorder:
         distance_ma: float,
         fallback: str | None = None,
         lambdas: dict[str, float] | None = None,
+        reasons: list[str] | None = None,
     ) -> None:
-        """Record one control period of one patient (amplitudes in mA, one per channel)."""
+        """Record one control period of one patient (amplitudes in mA, one per channel).
+
+        ``applied_ma`` is what the patient received; ``reasons`` names every reason the
+        command departed from the proposal or from a ramp (:data:`safety.wrappers.INPUT_REASONS`).
+        """
         key = (str(controller), int(patient), int(episode))
         m = {
             "controller": key[0],
@@ -123,6 +128,8 @@ class RunRecorder:
             "fallback": None if fallback is None else str(fallback),
             "lambdas": None if lambdas is None else {str(k): _num(v) for k, v in lambdas.items()},
         }
+        if reasons is not None:
+            m["reasons"] = [str(r) for r in reasons]
         self._step_index[key] = m["step"] + 1
         with self._lock:
             self._check_open()

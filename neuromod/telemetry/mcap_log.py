@@ -62,11 +62,21 @@ STEP_SCHEMA: dict[str, Any] = {
         "estimate": {**_NUM, "description": "the device's estimate of the biomarker"},
         "biomarker_true": {**_NUM, "description": "ground truth (scoring and plots only)"},
         "proposed_ma": {"type": "array", "items": _NUM, "description": "controller's u, mA"},
-        "applied_ma": {"type": "array", "items": _NUM, "description": "shield's u*, mA"},
+        "applied_ma": {
+            "type": "array",
+            "items": _NUM,
+            "description": "what the patient received (the shield's u*), mA",
+        },
         "costs": {**_NUM_MAP, "description": "this period's cost per channel"},
         "intervened": {"type": "boolean", "description": "the shield changed the command"},
         "distance_ma": {**_NUM, "description": "|u* - u|, mA"},
         "fallback": {"type": ["string", "null"], "description": "fallback reason, if any"},
+        "reasons": {
+            "type": "array",
+            "items": {"type": "string"},
+            "description": "every reason the command departed from the proposal or a ramp "
+            "(safety.wrappers.INPUT_REASONS); absent in logs written before it existed",
+        },
         "lambdas": {
             "anyOf": [_NUM_MAP, {"type": "null"}],
             "description": "the accountant's multiplier per channel (learners only)",
