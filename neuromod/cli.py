@@ -15,16 +15,10 @@ from typing import Annotated, Any, NoReturn
 import typer
 from rich.console import Console
 from rich.table import Table
+from typer.core import TyperGroup
 
 from neuromod import __version__
 
-app = typer.Typer(
-    name="neuromod",
-    help="Design and test safety-constrained closed-loop neuromodulation controllers in simulation.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
 console = Console()
 USER_ERROR = 2
 
@@ -33,6 +27,52 @@ def fail(message: str) -> NoReturn:
     """Print one line for a user error and exit with status 2."""
     print(f"error: {message}", file=sys.stderr)
     raise typer.Exit(USER_ERROR)
+
+
+# click's exceptions as typer raises them (typer vendors its own click: not ``import click``).
+_click_errors = sys.modules[typer.BadParameter.__module__]
+
+
+def _usage_line(e: Any) -> str:
+    """A click usage error (a bad option value, a missing argument) as one line."""
+    where = f" (see `{e.ctx.command_path} --help`)" if e.ctx is not None else ""
+    param = getattr(e, "param", None)
+    if type(e) is _click_errors.BadParameter and param is not None and e.message:
+        name = param.opts[0] if param.param_type_name == "option" else param.human_readable_name
+        message = e.message.rstrip(".")
+        return f"{name}: {message[:1].lower()}{message[1:]}{where}"
+    return f"{e.format_message().rstrip('.')}{where}"
+
+
+class _OneLineUsageErrors(TyperGroup):
+    """Usage errors (``--seed abc``, an unknown option) as one ``error:`` line, exit 2, like
+    every other user error, instead of click's usage box."""
+
+    def make_context(self, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return super().make_context(*args, **kwargs)
+        except getattr(_click_errors, "NoArgsIsHelpError", ()):
+            raise
+        except _click_errors.UsageError as e:
+            fail(_usage_line(e))
+
+    def invoke(self, ctx: Any) -> Any:
+        try:
+            return super().invoke(ctx)
+        except getattr(_click_errors, "NoArgsIsHelpError", ()):
+            raise
+        except _click_errors.UsageError as e:
+            fail(_usage_line(e))
+
+
+app = typer.Typer(
+    name="neuromod",
+    help="Design and test safety-constrained closed-loop neuromodulation controllers in simulation.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    cls=_OneLineUsageErrors,
+)
 
 
 def _version(value: bool) -> None:
@@ -56,30 +96,57 @@ def _read_toml(path: Path) -> dict[str, Any]:
             return tomllib.load(f)
     except FileNotFoundError:
         fail(f"{path}: no such file")
+    except IsADirectoryError:
+        fail(f"{path}: is a directory (allowed: a TOML file)")
+    except UnicodeDecodeError:
+        fail(f"{path}: not a UTF-8 text file (allowed: a TOML file)")
     except tomllib.TOMLDecodeError as e:
         fail(f"{path}: not valid TOML ({e})")
+    except OSError as e:
+        fail(f"{path}: cannot be read ({e.strerror})")
 
 
 @app.command("limits")
 def limits_cmd(
     file: Annotated[
-        Path, typer.Argument(help="A TOML file with a [limits] table (e.g. a scenario).")
+        Path,
+        typer.Argument(
+            help="A scenario (its [limits] table, or the default limits where it has none), "
+            "or a TOML file of StimulationLimits fields."
+        ),
     ],
 ) -> None:
     """Check a stimulator's hard limits and show what they imply (charge, Shannon k, TEED)."""
+    from neuromod.scenario import WALKER_MODELS, Scenario
     from safety import LimitsError, StimulationLimits
 
     data = _read_toml(file)
-    table = data.get("limits", data)
+    scenario = any(k in Scenario.model_fields for k in data)
+    patients = data.get("patients")
+    model = patients.get("model") if isinstance(patients, dict) else None
+    if scenario and model in WALKER_MODELS:
+        fail(
+            f"{file}: patients.model: {model!r} is a walker task, which has action limits (the "
+            "env's action box and walker.action_rate_limit_per_s), not stimulation limits "
+            "(allowed: a neuromodulation scenario or a file of [limits])"
+        )
+    # A scenario's limits are its [limits] table (the default stimulator where it has none);
+    # any other file is read as the table itself.
+    table, prefix = (data.get("limits", {}), "limits.") if scenario else (data, "")
     if not isinstance(table, dict):
-        fail(f"{file}: limits must be a table")
+        fail(f"{file}: limits: {table!r} is not allowed (allowed: a table)")
+    known = [f for f in StimulationLimits.__dataclass_fields__ if not f.startswith("_")]
+    for key in table:
+        if key not in known:
+            fail(f"{file}: {prefix}{key}: unknown key (allowed: {', '.join(known)})")
     try:
         lim = StimulationLimits(**table)
     except LimitsError as e:
-        fail(f"{file}: limits.{e}")
-    except TypeError as e:
-        fail(f"{file}: limits: {e}")
-    t = Table(title=f"Stimulation limits from {file}")
+        fail(f"{file}: {prefix}{e}")
+    except (TypeError, ValueError) as e:
+        fail(f"{file}: {prefix.rstrip('.') or 'limits'}: {e}")
+    default = " (the default stimulator: no [limits] table)" if scenario and not table else ""
+    t = Table(title=f"Stimulation limits from {file}{default}")
     for col in (
         "channel",
         "window mA",
@@ -129,6 +196,13 @@ def _load(scenario: str, seed: int | None = None):
             fail(f"--seed: {seed} is not allowed (allowed: an integer from 0 to {2**31 - 1})")
         s = s.model_copy(update={"seed": seed})
     return s
+
+
+def _field(scenario: str, path: str) -> str:
+    """``FILE: FIELD`` for a field of the scenario named ``scenario``."""
+    from neuromod.scenario import find_scenario
+
+    return f"{find_scenario(scenario)}: {path}"
 
 
 class RichProgress:
@@ -196,12 +270,136 @@ def _progress(quiet: bool):
     return QuietProgress() if quiet else RichProgress()
 
 
+def _writable_dir(path: Path, flag: str | None = "--out") -> Path | None:
+    """Fail (one line) unless a run can write to directory ``path``, before anything is
+    written; the outermost folder this invocation will create (None: ``path`` exists)."""
+    name = f"{flag}: {path}" if flag else f"{path}"
+    hint = "" if flag else "; pass --out DIR"
+    if path.exists():
+        if not path.is_dir():
+            fail(f"{name}: exists and is not a directory (allowed: a new or an existing directory)")
+        if not os.access(path, os.W_OK | os.X_OK):
+            fail(f"{name}: not writable (allowed: a directory you can write to{hint})")
+        return None
+    first, parent = path, path.parent
+    while not parent.exists() and parent != parent.parent:
+        first, parent = parent, parent.parent
+    if not parent.is_dir():
+        fail(f"{name}: cannot be created ({parent} is a file, not a directory)")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        fail(f"{name}: cannot be created ({parent} is not writable{hint})")
+    return first
+
+
+def _remove_created(created: Path | None, run_dir: Path) -> None:
+    """After a user error: remove the folders this invocation created, unless training left
+    a checkpoint in them (never a folder that existed before)."""
+    if created is not None and not any((run_dir / "training").glob("*.pt")):
+        import shutil
+
+        shutil.rmtree(created, ignore_errors=True)
+
+
+CHECKPOINT_ALLOWED = (
+    "allowed: a checkpoint written by `neuromod train`, e.g. RUN_DIR/training/checkpoint.pt"
+)
+
+
+def _check_checkpoint(path: Path, s, field: str) -> None:
+    """Fail (one line naming ``field`` and the file) unless ``path`` is a checkpoint whose
+    policy fits scenario ``s``'s task; before anything is written."""
+    name = "checkpoint.pt"
+    if not path.exists():
+        fail(f"{field}: {path}: no such file")
+    if path.is_dir():
+        if (path / "training" / name).is_file():
+            fail(
+                f"{field}: {path}: a run directory, not a checkpoint (allowed: a checkpoint "
+                f"file, here {path / 'training' / name})"
+            )
+        if not (path / name).is_file():
+            fail(f"{field}: {path}: a directory without {name} ({CHECKPOINT_ALLOWED})")
+    elif path.stat().st_size == 0:
+        fail(f"{field}: {path}: an empty file, not a checkpoint ({CHECKPOINT_ALLOWED})")
+    from neuromod.controllers import LearnerMissingError, load_learned
+
+    try:
+        ctrl = load_learned(path)  # rebuilds the policy: everything evaluation reads is there
+        from neuromod.learn.checkpoint import load_checkpoint
+
+        state = load_checkpoint(path)
+    except LearnerMissingError as e:
+        fail(str(e))
+    except OSError as e:
+        fail(f"{field}: {path}: cannot be read ({e.strerror})")
+    except KeyError as e:
+        fail(f"{field}: {path}: not a checkpoint (no {e} in it) ({CHECKPOINT_ALLOWED})")
+    except (ValueError, TypeError, RuntimeError, AttributeError) as e:
+        # CheckpointError (a ValueError) names the file and why; the rest: a file torch
+        # reads that holds something other than a policy.
+        text = str(e).splitlines()[0] if str(e) else type(e).__name__
+        text = text if text.startswith(str(path)) else f"{path}: not a checkpoint ({text})"
+        fail(f"{field}: {text} ({CHECKPOINT_ALLOWED})")
+    trained = [str(c) for c in state.get("cost_names") or []]
+    channels = list(s.budget_map())
+    if trained and not set(trained) <= set(channels):
+
+        def task(costs: list[str]) -> str:
+            kind = "a walker task" if "velocity" in costs else "a neuromodulation task"
+            return f"{kind} (costs {', '.join(costs)})"
+
+        fail(
+            f"{field}: {path}: trained for {task(trained)}, but scenario {s.name!r} is "
+            f"{task(channels)} (allowed: a checkpoint trained for this scenario's task)"
+        )
+    obs, act = int(state["actor_spec"]["obs_dim"]), int(ctrl.n_channels)
+    want_obs, want_act = _task_dims(s)
+    if (want_obs is not None and want_obs != obs) or (want_act is not None and want_act != act):
+
+        def n(k: int | None, what: str) -> str:
+            return f"{k} {what}" if k == 1 else f"{k} {what}s"
+
+        has = n(want_act, "action") if want_obs is None else f"{want_obs} and {want_act}"
+        fail(
+            f"{field}: {path}: its policy takes {n(obs, 'observation')} and gives "
+            f"{n(act, 'action')}, but scenario {s.name!r} ({s.env_id}) has {has} (allowed: a "
+            "checkpoint trained for this scenario's task)"
+        )
+
+
+def _task_dims(s) -> tuple[int | None, int | None]:
+    """(observations, actions) of the scenario's task, None where not known without
+    building its patients: a neuromodulation task's observation follows its channels, so
+    only those are compared; a walker whose env cannot be built here gives (None, None)
+    (the run says why)."""
+    if not s.is_walker:
+        return None, s.stimulation_limits().n_channels
+    import warnings
+
+    import gymnasium as gym
+
+    from neuromod.runner import make_env
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env = make_env(s, "eval", num_envs=1)
+    except (ImportError, OSError, gym.error.Error):
+        return None, None
+    try:
+        return int(env.single_observation_space.shape[0]), int(env.single_action_space.shape[0])
+    finally:
+        env.close()
+
+
 def _execute(s, out: Path | None, quiet: bool, **kwargs: Any):
-    """Run with progress; user errors exit 2, Ctrl-C exits 130 leaving a readable run dir."""
+    """Run with progress; user errors exit 2 (leaving no run directory this invocation
+    created), Ctrl-C exits 130 leaving a readable run dir."""
     from neuromod.controllers import LearnerMissingError
     from neuromod.runner import RunError, default_run_dir, run
 
     run_dir = out if out is not None else default_run_dir(s)
+    created = _writable_dir(run_dir, "--out" if out is not None else None)
     progress = _progress(quiet)
     if not quiet:
         console.print(f"run directory: {run_dir}")
@@ -212,6 +410,7 @@ def _execute(s, out: Path | None, quiet: bool, **kwargs: Any):
             with progress:
                 result = run(s, run_dir, progress=progress, **kwargs)
     except (RunError, LearnerMissingError) as e:
+        _remove_created(created, run_dir)
         fail(str(e))
     except KeyboardInterrupt:
         print(
@@ -319,6 +518,8 @@ def run_cmd(
     episodes.rrd, summary.json and the report to the run directory, whose path is printed
     last."""
     s = _load(scenario, seed)
+    if s.compare.checkpoint and "learned" in s.controllers():
+        _check_checkpoint(Path(s.compare.checkpoint), s, _field(scenario, "compare.checkpoint"))
     _finish(_execute(s, out, quiet, live=live), quiet)
 
 
@@ -339,6 +540,7 @@ def train_cmd(
     if not s.has_learner:
         fail("learner.algo: 'none' leaves nothing to train (allowed: ppo_lag, a2c_lag)")
     run_dir = out if out is not None else default_run_dir(s)
+    created = _writable_dir(run_dir, "--out" if out is not None else None)
     progress = _progress(quiet)
     if not quiet:
         console.print(f"run directory: {run_dir}")
@@ -349,6 +551,7 @@ def train_cmd(
             with progress:
                 t = train_only(s, run_dir, progress=progress)
     except RunError as e:
+        _remove_created(created, run_dir)
         fail(str(e))
     except KeyboardInterrupt:
         print(f"interrupted: the last checkpoint is in {run_dir}/training", file=sys.stderr)
@@ -397,8 +600,8 @@ def evaluate_cmd(
         ckpt = checkpoint or (Path(s.compare.checkpoint) if s.compare.checkpoint else None)
         if ckpt is None:
             fail("--checkpoint: missing (required for the learned controller)")
-        if not ckpt.exists():
-            fail(f"--checkpoint: {ckpt}: no such file")
+        field = "--checkpoint" if checkpoint else _field(scenario, "compare.checkpoint")
+        _check_checkpoint(ckpt, s, field)
         checkpoint = ckpt
     elif checkpoint is not None:
         fail(f"--checkpoint: only for the learned controller, not {controller!r}")
@@ -414,6 +617,53 @@ def _run_dir(path: Path) -> Path:
     return path
 
 
+def _check_run_files(run_dir: Path) -> None:
+    """Fail (one line naming the file) where a file of the run is not what the run wrote:
+    the runner writes summary.json atomically, so a damaged one was not left by a run. An
+    episodes.mcap cut short (a killed run) is fine: the report reads it up to its end."""
+    import json
+
+    summary = run_dir / "summary.json"
+    if summary.exists():
+        try:
+            data = json.loads(summary.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as e:  # UnicodeDecodeError and JSONDecodeError included
+            why = getattr(e, "strerror", None) or str(e).splitlines()[0]
+            fail(
+                f"{summary}: not a run summary ({why}) (allowed: the summary.json a run "
+                "writes; move it away to report from the rest)"
+            )
+        if not isinstance(data, dict):
+            fail(
+                f"{summary}: not a run summary (a JSON {type(data).__name__}, not an object) "
+                "(allowed: the summary.json a run writes; move it away to report from the rest)"
+            )
+    scenario = run_dir / "scenario.toml"
+    if scenario.exists():
+        try:
+            scenario.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            fail(f"{scenario}: not a UTF-8 text file (allowed: the scenario.toml a run writes)")
+        except OSError as e:
+            fail(f"{scenario}: cannot be read ({e.strerror})")
+    _check_magic(run_dir / "episodes.mcap", b"\x89MCAP", "an MCAP recording")
+
+
+def _check_magic(path: Path, magic: bytes, what: str) -> None:
+    """Fail unless ``path`` (where it exists and is not empty) starts like ``what``."""
+    if not path.exists():
+        return
+    if path.is_dir():
+        fail(f"{path}: is a directory (allowed: {what} a run writes)")
+    try:
+        with path.open("rb") as f:
+            head = f.read(len(magic))
+    except OSError as e:
+        fail(f"{path}: cannot be read ({e.strerror})")
+    if head and head != magic:
+        fail(f"{path}: not {what} (it does not start like one; allowed: {what} a run writes)")
+
+
 @app.command("report")
 def report_cmd(
     run_dir: Annotated[Path, typer.Argument(help="A run directory (from `neuromod run`).")],
@@ -424,6 +674,7 @@ def report_cmd(
     _run_dir(run_dir)
     if not any((run_dir / f).exists() for f in ("summary.json", "episodes.mcap", "scenario.toml")):
         fail(f"{run_dir}: not a run directory (no summary.json, episodes.mcap or scenario.toml)")
+    _check_run_files(run_dir)
     try:
         html, md = build_report(run_dir)
     except RunError as e:
@@ -443,6 +694,7 @@ def view_cmd(
     rrd = _run_dir(run_dir) / "episodes.rrd"
     if not rrd.exists():
         fail(f"{rrd}: no such file (the run had outputs.rerun = false, or did not get that far)")
+    _check_magic(rrd, b"RRF", "a Rerun recording")
     exe = Path(sys.executable).with_name("rerun")
     exe_s = str(exe) if exe.exists() else shutil.which("rerun")
     display = sys.platform in ("darwin", "win32") or bool(
@@ -545,6 +797,7 @@ def sweep_cmd(
     if cohort_eval is not None:
         cohort = CohortSpec(cohort_eval, patients or s.patients.held_out, chunk, checkpoint)
     sweep_dir = out if out is not None else default_sweep_dir(s, cohort)
+    _writable_dir(sweep_dir, "--out" if out is not None else None)
     try:
         seed_list = parse_seeds(seeds) if seeds is not None else None
         kwargs: dict[str, Any] = dict(

@@ -451,6 +451,8 @@ def _pydantic_problems(err: ValidationError) -> list[Problem]:
             }[t]
             bound = next(iter(ctx.values()))
             allowed = f"{op} {bound}"
+            if isinstance(given, float) and not math.isfinite(given):  # nan, inf
+                allowed = f"a finite number {op} {bound}"
         elif t == "literal_error":
             allowed = f"one of {ctx.get('expected')}"
         elif t == "string_pattern_mismatch":

@@ -85,6 +85,11 @@ BAD = [
         "learner.config.learning_rate",
     ),
     ("not TOML", "name = \n[patients", "not valid TOML"),
+    (
+        "nan budget",
+        GOOD + "[budgets]\nenergy = nan\n",
+        "budgets.energy: nan is not allowed (allowed: a finite number",
+    ),
     ("missing file", None, "no such file"),
 ]
 
@@ -217,3 +222,254 @@ def test_ctrl_c_leaves_a_run_directory_that_report_can_read(tmp_path):
     out = runner.invoke(app, ["report", str(run_dir)])
     assert out.exit_code == 0, out.stderr
     assert (run_dir / "report.html").exists()
+
+
+# ---- user errors, path by path: one line naming the file or field, exit 2, nothing left ----
+def _one_error_line(out, *names: str) -> str:
+    """The single ``error:`` line of a user error (exit 2, no traceback), naming ``names``."""
+    assert out.exit_code == 2, (out.exit_code, out.stdout, out.stderr, out.exception)
+    assert out.exception is None or isinstance(out.exception, SystemExit), out.exception
+    assert "Traceback" not in out.stdout + out.stderr
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("error: "), lines[0]
+    for name in names:
+        assert name in lines[0], (name, lines[0])
+    return lines[0]
+
+
+TINY_LEARNER = TINY.replace("calibration_s = 12.0", "calibration_s = 4.0") + (
+    '[learner]\nalgo = "ppo_lag"\nenv_steps = 32\nn_envs = 1\n'
+    "[learner.config]\nrollout_steps = 32\nhidden_sizes = [8]\nupdate_epochs = 1\n"
+    "num_minibatches = 1\n"
+)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A real (tiny) checkpoint of the linear task, as `neuromod train` writes it."""
+    from neuromod.runner import train_only
+    from neuromod.scenario import loads_scenario
+
+    t = train_only(loads_scenario(TINY_LEARNER), tmp_path_factory.mktemp("train") / "run")
+    return t.checkpoint
+
+
+def _bad_checkpoint(kind: str, good: Path, d: Path) -> tuple[Path, str]:
+    """A checkpoint argument that is wrong in way ``kind``, and the scenario to use it with."""
+    if kind == "missing":
+        return d / "nope.pt", "tiny"
+    if kind == "not a checkpoint":
+        (d / "notes.pt").write_text("not a checkpoint")
+        return d / "notes.pt", "tiny"
+    if kind == "empty":
+        (d / "empty.pt").write_bytes(b"")
+        return d / "empty.pt", "tiny"
+    if kind == "directory":
+        (d / "folder").mkdir()
+        return d / "folder", "tiny"
+    if kind == "run directory":  # the run folder instead of RUN/training/checkpoint.pt
+        return good.parents[1], "tiny"
+    if kind == "truncated":
+        data = good.read_bytes()
+        (d / "half.pt").write_bytes(data[: len(data) // 2])
+        return d / "half.pt", "tiny"
+    if kind == "another task":  # the linear task's policy on a walker
+        return good, str(ROOT / "scenarios" / "bipedal_walker.toml")
+    if kind == "other dimensions":  # a walker's costs, but 7 observations and 1 action
+        import torch
+
+        from neuromod.learn.checkpoint import save_checkpoint
+
+        state = torch.load(good, map_location="cpu", weights_only=True)
+        state.pop("format")
+        state.update(cost_names=["velocity"], budgets={"velocity": 25.0})
+        return save_checkpoint(d / "walker.pt", state), str(
+            ROOT / "scenarios" / "bipedal_walker.toml"
+        )
+    raise AssertionError(kind)
+
+
+CHECKPOINT_CASES = {
+    # kind: what the line must say besides the file
+    "missing": "no such file",
+    "not a checkpoint": "neuromod train",
+    "empty": "empty",
+    "directory": "checkpoint.pt",
+    "run directory": "training/checkpoint.pt",
+    "truncated": "cut short",
+    "another task": "walker task",
+    "other dimensions": "24 and 4",
+}
+
+
+@pytest.mark.parametrize("kind", list(CHECKPOINT_CASES))
+def test_a_bad_checkpoint_is_one_line_and_leaves_no_run_directory(
+    kind, checkpoint, tmp_path, monkeypatch
+):
+    work = tmp_path / "work"
+    work.mkdir()
+    ckpt, scenario = _bad_checkpoint(kind, checkpoint, tmp_path)
+    if scenario == "tiny":
+        scenario = str(tmp_path / "tiny.toml")
+        Path(scenario).write_text(TINY)
+    monkeypatch.chdir(work)  # the default run directory would go to work/runs
+    args = ["evaluate", scenario, "-c", "learned", "--checkpoint", str(ckpt), "-q"]
+    out = runner.invoke(app, args)
+    _one_error_line(out, "--checkpoint", str(ckpt), CHECKPOINT_CASES[kind])
+    out = runner.invoke(app, [*args, "--out", str(tmp_path / "run")])
+    _one_error_line(out, "--checkpoint", str(ckpt))
+    assert list(work.iterdir()) == [] and not (tmp_path / "run").exists()
+
+
+def test_a_bad_checkpoint_in_the_scenario_names_the_file_and_field(tmp_path):
+    (tmp_path / "notes.pt").write_text("not a checkpoint")
+    path = tmp_path / "s.toml"
+    text = TINY.replace('controllers = ["off", "cdbs", "dual_threshold"]', "")
+    path.write_text(text.replace("[compare]", f"[compare]\ncheckpoint = '{tmp_path / 'notes.pt'}'"))
+    for command in (["run", str(path)], ["evaluate", str(path), "-c", "learned"]):
+        out = runner.invoke(app, [*command, "--out", str(tmp_path / "run"), "-q"])
+        _one_error_line(out, f"{path}: compare.checkpoint", "notes.pt", "neuromod train")
+        assert not (tmp_path / "run").exists()
+
+
+def test_a_good_checkpoint_still_evaluates(checkpoint, tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY)
+    run_dir = tmp_path / "run"
+    args = ["evaluate", str(path), "-c", "learned", "--checkpoint", str(checkpoint)]
+    out = runner.invoke(app, [*args, "--out", str(run_dir), "-q"])
+    assert out.exit_code == 0, out.stderr
+    assert list(json.loads((run_dir / "summary.json").read_text())["controllers"]) == ["learned"]
+
+
+def test_a_training_error_leaves_no_run_directory(tmp_path, monkeypatch):
+    path = tmp_path / "t.toml"
+    path.write_text(TINY_LEARNER.replace("update_epochs = 1", "update_epochs = 1\ngamma = 2.0"))
+    monkeypatch.chdir(tmp_path)
+    out = runner.invoke(app, ["train", str(path), "--out", "new/run", "-q"])
+    _one_error_line(out, "gamma", "allowed")
+    assert not (tmp_path / "new").exists()
+
+
+def _limits_case(kind: str, d: Path) -> tuple[Path, tuple[str, ...]]:
+    if kind == "directory":
+        return d, (str(d), "directory")
+    if kind == "binary":
+        (d / "b.toml").write_bytes(b"\xff\xfe\x00binary")
+        return d / "b.toml", ("b.toml", "UTF-8")
+    if kind == "walker scenario":
+        p = ROOT / "scenarios" / "ant_velocity.toml"
+        return p, (str(p), "patients.model", "walker", "action limits")
+    if kind == "unknown key":
+        (d / "l.toml").write_text("amplitude_ma = [0.0, 3.0]\ncolour = 1\n")
+        return d / "l.toml", ("l.toml", "colour: unknown key", "pulse_width_us")
+    raise AssertionError(kind)
+
+
+@pytest.mark.parametrize("kind", ["directory", "binary", "walker scenario", "unknown key"])
+def test_limits_on_a_bad_file_is_one_line(kind, tmp_path):
+    path, names = _limits_case(kind, tmp_path)
+    _one_error_line(runner.invoke(app, ["limits", str(path)]), *names)
+
+
+def test_limits_on_a_directory_prints_no_traceback_from_the_real_command(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "neuromod.cli", "limits", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert out.stderr.strip() == f"error: {tmp_path}: is a directory (allowed: a TOML file)"
+
+
+def test_limits_of_a_scenario_without_a_limits_table_are_the_default_stimulator(tmp_path):
+    path = tmp_path / "t.toml"
+    path.write_text(GOOD)
+    out = runner.invoke(app, ["limits", str(path)])
+    assert out.exit_code == 0, out.stderr
+    assert "0.18" in out.stdout  # charge per phase at the default 3 mA, 60 us
+
+
+@pytest.mark.parametrize(
+    "args,name",
+    [
+        (["run", "{s}", "--seed", "abc"], "--seed: "),
+        (["sweep", "{s}", "--workers", "two"], "--workers: "),
+        (["run", "{s}", "--colour", "red"], "--colour"),
+        (["evaluate", "{s}"], "--controller"),
+    ],
+    ids=["non-integer seed", "non-integer workers", "unknown option", "missing option"],
+)
+def test_usage_errors_are_one_line(args, name, tmp_path):
+    path = tmp_path / "t.toml"
+    path.write_text(GOOD)
+    out = runner.invoke(app, [a.replace("{s}", str(path)) for a in args])
+    _one_error_line(out, name, f"neuromod {args[0]} --help")
+
+
+@pytest.mark.parametrize("command", ["run", "evaluate", "train", "sweep"])
+def test_an_output_path_that_is_a_file_is_one_line(command, tmp_path):
+    path = tmp_path / "t.toml"
+    path.write_text(TINY_LEARNER)
+    (tmp_path / "taken").write_text("keep me")
+    extra = ["-c", "cdbs"] if command == "evaluate" else []
+    for out_path in (tmp_path / "taken", tmp_path / "taken" / "run"):
+        out = runner.invoke(app, [command, str(path), *extra, "--out", str(out_path), "-q"])
+        _one_error_line(out, "--out", str(out_path), "not a directory")
+    assert (tmp_path / "taken").read_text() == "keep me"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.toml", "taken"]
+
+
+def test_an_output_directory_that_cannot_be_written_is_one_line(tmp_path, monkeypatch):
+    path = tmp_path / "t.toml"
+    path.write_text(TINY)
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    if os.geteuid() == 0:  # root writes anywhere: let the check see what a user would
+        real = os.access
+        monkeypatch.setattr(os, "access", lambda p, mode: Path(p) != locked and real(p, mode))
+    try:
+        out = runner.invoke(app, ["run", str(path), "--out", str(locked / "run"), "-q"])
+        _one_error_line(out, "--out", str(locked), "not writable")
+    finally:
+        locked.chmod(0o755)
+    assert list(locked.iterdir()) == []
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli") / "run"
+    path = d.parent / "tiny.toml"
+    path.write_text(TINY)
+    out = runner.invoke(app, ["evaluate", str(path), "-c", "cdbs", "--out", str(d), "-q"])
+    assert out.exit_code == 0, out.stderr
+    return d
+
+
+@pytest.mark.parametrize(
+    "file,content,what",
+    [
+        ("summary.json", b'{"complete": tru', "summary.json: not a run summary"),
+        ("summary.json", b"[1, 2]", "summary.json: not a run summary"),
+        ("scenario.toml", b"\xff\xfe", "scenario.toml: not a UTF-8 text file"),
+        ("episodes.mcap", b"garbage, not MCAP", "episodes.mcap: not an MCAP recording"),
+    ],
+    ids=["summary not JSON", "summary not an object", "scenario not text", "mcap garbage"],
+)
+def test_report_on_a_damaged_run_file_is_one_line(run_dir, tmp_path, file, content, what):
+    import shutil
+
+    d = tmp_path / "run"
+    shutil.copytree(run_dir, d)
+    (d / file).write_bytes(content)
+    _one_error_line(runner.invoke(app, ["report", str(d)]), str(d / file).replace(file, what))
+    assert not (d / "report.html").exists() and not (d / "report.md").exists()
+
+
+def test_view_of_a_recording_that_is_not_one_is_one_line(tmp_path):
+    (tmp_path / "episodes.rrd").write_text("garbage")
+    out = runner.invoke(app, ["view", str(tmp_path)])
+    _one_error_line(out, str(tmp_path / "episodes.rrd"), "not a Rerun recording")

@@ -10,6 +10,7 @@ unpickles (load checkpoints you trust).
 from __future__ import annotations
 
 import os
+import pickle
 import random
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,11 @@ import torch
 
 CHECKPOINT_NAME = "checkpoint.pt"
 FORMAT = 1
+
+
+class CheckpointError(ValueError):
+    """A file that is not a checkpoint this code wrote (empty, cut short, another format):
+    the message names the file and why."""
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
@@ -39,13 +45,27 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Read a checkpoint (a file, or a run folder holding ``checkpoint.pt``) onto the CPU."""
+    """Read a checkpoint (a file, or a run folder holding ``checkpoint.pt``) onto the CPU;
+    :class:`CheckpointError` (a ValueError naming the file) where the file is not one."""
     path = Path(path)
     if path.is_dir():
         path = path / CHECKPOINT_NAME
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except EOFError:
+        raise CheckpointError(f"{path}: not a checkpoint (the file is empty)") from None
+    except RuntimeError:  # torch's zip reader: a file cut short or damaged
+        raise CheckpointError(
+            f"{path}: not a complete checkpoint (cut short or damaged: not a whole torch archive)"
+        ) from None
+    except pickle.UnpicklingError:  # not torch's format at all, or objects we never save
+        raise CheckpointError(f"{path}: not a checkpoint (not a torch checkpoint file)") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: not a checkpoint (it holds a {type(state).__name__})")
     if state.get("format") != FORMAT:
-        raise ValueError(f"{path}: checkpoint format {state.get('format')!r}, expected {FORMAT}")
+        raise CheckpointError(
+            f"{path}: checkpoint format {state.get('format')!r}, expected {FORMAT}"
+        )
     return state
 
 
