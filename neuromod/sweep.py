@@ -667,9 +667,7 @@ def _concat(accs: list[_Acc]) -> _Acc:
             kinds[k] = kinds.get(k, 0) + int(v)
     out.violation_kinds = kinds
     seen = {r for a in accs for r in a.reasons}
-    out.reasons = {
-        r: np.concatenate([a.reasons.get(r, np.zeros(a.n)) for a in accs]) for r in seen
-    }
+    out.reasons = {r: np.concatenate([a.reasons.get(r, np.zeros(a.n)) for a in accs]) for r in seen}
     return out
 
 
