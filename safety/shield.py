@@ -148,8 +148,7 @@ class Interventions:
     def __post_init__(self) -> None:
         if self.override is None:
             object.__setattr__(self, "override", np.zeros(len(self.fallback), dtype=np.int8))
-        for name in ("proposed", "applied", "lower", "upper", "fallback", "override"):
-            arr = getattr(self, name)
+        for arr in (self.proposed, self.applied, self.lower, self.upper):
             if isinstance(arr, np.ndarray):
                 arr.setflags(write=False)
 
@@ -328,6 +327,8 @@ def _real_number(x: object) -> bool:
 def _as_commands(name: str, value: object) -> np.ndarray:
     """``value`` as a float64 array (a copy), refusing booleans and complex numbers, which
     numpy would turn into 1.0 or silently drop the imaginary part of."""
+    if isinstance(value, np.ndarray) and value.dtype.kind in "fiu":
+        return np.array(value, dtype=np.float64, copy=True)  # the common case, fast
     if isinstance(value, bool | np.bool_ | complex | np.complexfloating):
         raise TypeError(f"{name}: {value!r} is not allowed (allowed: real numbers in mA)")
     arr = np.asarray(value)
@@ -440,24 +441,29 @@ class Shield:
         (``lo = hi = default``); see :meth:`_bounds` for the override flags.
         """
         prev = np.atleast_2d(np.asarray(previous_ma, dtype=float))
-        lo, hi, _ = self._bounds(prev, np.isfinite(prev))
+        known = np.isfinite(prev)
+        lo, hi, _ = self._bounds(prev, None if known.all() else known)
         return lo, hi
 
     def _bounds(
-        self, prev: np.ndarray, known: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(lo, hi, override)`` for rows of previous commands, ``known`` marking the finite
-        entries. Absolute limits win over ramps (see the module docstring), and every such
-        override is flagged (:class:`Override`)."""
+        self, prev: np.ndarray, known: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """``(lo, hi, override)`` for rows of previous commands; ``known`` marks the finite
+        entries (None: all are). Absolute limits win over ramps (see the module docstring),
+        and every such override is flagged (:class:`Override`; None: no row has one)."""
         amin, amax = self._amin, self._amax
-        pf = np.where(known, prev, self._default)
+        pf = prev if known is None else np.where(known, prev, self._default)
         ceil, floor = pf + self._up, pf - self._down
         lo = np.minimum(np.maximum(floor, amin), amax)
         hi = np.minimum(np.maximum(ceil, amin), amax)
-        override = np.zeros(len(prev), dtype=np.int8)
-        override |= np.where((known & (ceil < amin)).any(axis=1), 1, 0).astype(np.int8)
-        override |= np.where((known & (floor > amax)).any(axis=1), 2, 0).astype(np.int8)
-        if not known.all():
+        up_over, down_over = ceil < amin, floor > amax
+        if known is not None:
+            up_over &= known
+            down_over &= known
+        override = None
+        if up_over.any() or down_over.any():
+            override = (up_over.any(axis=1) * 1 + down_over.any(axis=1) * 2).astype(np.int8)
+        if known is not None:
             # No previous to ramp from: the channel's safe default, the value the shield can
             # vouch for; the known channels keep their own ramps.
             lo = np.where(known, lo, self._default)
@@ -470,6 +476,8 @@ class Shield:
                     (self._total - self._sum_amin) / (s[over] - self._sum_amin), 0.0, 1.0
                 )
                 lo[over] = amin + (lo[over] - amin) * theta[:, None]
+                if override is None:
+                    override = np.zeros(len(prev), dtype=np.int8)
                 override[over] |= 4
         return lo, hi, override
 
@@ -514,8 +522,9 @@ class Shield:
 
         known = np.isfinite(prev)
         prev_ok = known.all(axis=1)
-        lo, hi, override = self._bounds(prev, known)
-        if not prev_ok.all():
+        all_known = bool(prev_ok.all())
+        lo, hi, override = self._bounds(prev, None if all_known else known)
+        if not all_known:
             # An unknown previous command: that row takes the fallback, channel by channel.
             fallback[~prev_ok] = Fallback.PREVIOUS_NOT_FINITE
             prev = np.where(known, prev, self._default)
@@ -578,23 +587,29 @@ class Shield:
         amin, amax, up, down, default = self._lists
         total, rc = self._total, range(self.n_channels)
         fb = Fallback.NONE
-        known = [math.isfinite(x) for x in prev]
-        prev_ok = all(known)
-        pf = [prev[c] if known[c] else default[c] for c in rc]
-        ceil = [pf[c] + up[c] for c in rc]
-        floor = [pf[c] - down[c] for c in rc]
-        lo = [min(max(floor[c], amin[c]), amax[c]) for c in rc]
-        hi = [min(max(ceil[c], amin[c]), amax[c]) for c in rc]
-        ov = 0
-        if any(known[c] and ceil[c] < amin[c] for c in rc):
-            ov |= 1
-        if any(known[c] and floor[c] > amax[c] for c in rc):
-            ov |= 2
-        if not prev_ok:
+        prev_ok = True
+        for x in prev:
+            if not math.isfinite(x):
+                prev_ok = False
+                break
+        if prev_ok:
+            pf = prev
+        else:
             # Unknown previous command: that channel is pinned to its safe default.
             fb = Fallback.PREVIOUS_NOT_FINITE
-            lo = [lo[c] if known[c] else default[c] for c in rc]
-            hi = [hi[c] if known[c] else default[c] for c in rc]
+            pf = [x if math.isfinite(x) else default[c] for c, x in enumerate(prev)]
+        lo, hi, ov = [], [], 0
+        for c in rc:
+            ceil, floor = pf[c] + up[c], pf[c] - down[c]
+            lo.append(min(max(floor, amin[c]), amax[c]))
+            hi.append(min(max(ceil, amin[c]), amax[c]))
+            if prev_ok or math.isfinite(prev[c]):
+                if ceil < amin[c]:
+                    ov |= 1
+                if floor > amax[c]:
+                    ov |= 2
+            else:
+                lo[c] = hi[c] = default[c]
         s = sum(lo)
         if self._cap_binds and s > total:
             theta = min(max((total - self._sum_amin) / (s - self._sum_amin), 0.0), 1.0)

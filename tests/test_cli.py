@@ -262,6 +262,9 @@ def _bad_checkpoint(kind: str, good: Path, d: Path) -> tuple[Path, str]:
     if kind == "not a checkpoint":
         (d / "notes.pt").write_text("not a checkpoint")
         return d / "notes.pt", "tiny"
+    if kind == "a short text file":  # torch's unpickler raises KeyError on this one
+        (d / "notes.txt").write_text("hi\n")
+        return d / "notes.txt", "tiny"
     if kind == "empty":
         (d / "empty.pt").write_bytes(b"")
         return d / "empty.pt", "tiny"
@@ -294,6 +297,7 @@ CHECKPOINT_CASES = {
     # kind: what the line must say besides the file
     "missing": "no such file",
     "not a checkpoint": "neuromod train",
+    "a short text file": "not a torch checkpoint file",
     "empty": "empty",
     "directory": "checkpoint.pt",
     "run directory": "training/checkpoint.pt",

@@ -10,7 +10,6 @@ unpickles (load checkpoints you trust).
 from __future__ import annotations
 
 import os
-import pickle
 import random
 from pathlib import Path
 from typing import Any
@@ -58,7 +57,10 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(
             f"{path}: not a complete checkpoint (cut short or damaged: not a whole torch archive)"
         ) from None
-    except pickle.UnpicklingError:  # not torch's format at all, or objects we never save
+    except OSError:
+        raise
+    except Exception:  # noqa: BLE001 - not torch's format at all (the unpickler raises
+        # UnpicklingError, KeyError, ValueError... on text), or objects we never save
         raise CheckpointError(f"{path}: not a checkpoint (not a torch checkpoint file)") from None
     if not isinstance(state, dict):
         raise CheckpointError(f"{path}: not a checkpoint (it holds a {type(state).__name__})")
