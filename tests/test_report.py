@@ -357,3 +357,34 @@ def test_one_unit_per_quantity_interventions_in_percent_and_costs_as_percent(run
         mean = summary["controllers"][name]["energy"]["mean"]
         assert cell.startswith(f"{100 * mean:.4g} %"), (cell, mean)
     assert "interventions (% of logged periods)" in md
+
+
+def test_the_shield_section_counts_every_departure_by_its_recorded_reason(tmp_path, run):
+    # A window raised to (1.5, 3) mA under a previous command of 0: the shield jumps to 1.5
+    # mA, which is the proposal, so only the recorded reason says a ramp was overridden.
+    summary = json.loads((run / "summary.json").read_text())
+    summary["controllers"]["dual_threshold"]["shield_reasons"] = {
+        "projection": 7,
+        "window_over_ramp_up": 2,
+        "dtype_hold": 1,
+    }
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    raised = Shield(StimulationLimits(amplitude_ma=(1.5, 3.0)), 0.02)
+    with RunRecorder(tmp_path, rerun=False) as rec:
+        prev = np.zeros(1)
+        for i, proposal in enumerate([1.5, 1.5, 9.0]):
+            u, record = raised.project(np.array([proposal]), prev)
+            rec.log_step(
+                "dual_threshold", 0, 0, i * 0.02, 1, 1, 1, [proposal], u[0], {"energy": 0.1},
+                bool(record.intervened[0]), float(record.distance[0]),
+                reasons=record.reasons(0),
+            )  # fmt: skip
+            prev = u[0]
+    ev = load_run(tmp_path)
+    dual = ev.controllers["dual_threshold"]
+    assert dual.interventions == 2  # the override, then the projection at the window top
+    assert dual.reasons == {"window over ramp-up (limit change)": 1, "window top": 1}
+    html = build_report(tmp_path)[0].read_text()
+    row = _controller_row(html, "every evaluated period, by reason", "dual_threshold")
+    assert "window over ramp-up (limit change): 2" in row and "projection" in row
+    assert "held: the env" in row

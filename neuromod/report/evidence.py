@@ -135,6 +135,9 @@ class ControllerEvidence:
     interventions: int = 0
     distances_ma: list[float] = field(default_factory=list)
     reasons: Counter = field(default_factory=Counter)
+    """Logged periods by the reason the command departed (the report's names)."""
+    reasons_all: dict[str, int] = field(default_factory=dict)
+    """Every evaluated period by reason, from ``summary.json``'s ``shield_reasons``."""
     audit: dict[str, int] | None = None
     example: Example | None = None
     hard_limits: Check | None = None
@@ -281,6 +284,7 @@ def _nan(v: Any) -> float:
 
 
 REASON_LABELS = {
+    "projection": "projection (limits, ramps or cap)",
     "proposal_not_finite": "fallback: proposal_not_finite",
     "previous_not_finite": "fallback: previous_not_finite",
     "solver_error": "fallback: solver_error",
@@ -488,6 +492,11 @@ def load_run(run_dir: str | Path) -> RunEvidence:
                 if metric is not None and key != "n_patients":
                     ev.metrics[key] = metric
             ev.n_patients = raw.get("n_patients")
+            ev.reasons_all = {
+                REASON_LABELS.get(str(k), str(k)): int(v)
+                for k, v in (raw.get("shield_reasons") or {}).items()
+                if isinstance(v, int | float) and v
+            }
             ev.budgets_met = {str(k): bool(v) for k, v in (raw.get("budgets_met") or {}).items()}
             ev.budget_verdicts = {
                 str(k): str(v) for k, v in (raw.get("budget_verdicts") or {}).items()

@@ -155,6 +155,14 @@ def context(ev: RunEvidence, images: dict[str, str], when: str) -> dict[str, Any
                 "reasons": sorted(c.reasons.items(), key=lambda kv: (-kv[1], kv[0])),
             }
         )
+    reason_rows = [
+        {
+            "name": c.name,
+            "reasons": sorted(c.reasons_all.items(), key=lambda kv: (-kv[1], kv[0])),
+        }
+        for c in ctrl
+        if c.reasons_all
+    ]
     episodes = [
         {
             "name": c.name,
@@ -196,6 +204,7 @@ def context(ev: RunEvidence, images: dict[str, str], when: str) -> dict[str, Any
         "images": images,
         "episodes": episodes,
         "shield_rows": shield_rows,
+        "reason_rows": reason_rows,
         "PASS": PASS,
         "FAIL": FAIL,
         "NO_DATA": NO_DATA,
