@@ -532,7 +532,7 @@ class Shield:
         p_ok = np.isfinite(p).all(axis=1)
         fallback[~p_ok & prev_ok] = Fallback.PROPOSAL_NOT_FINITE
         todo = p_ok & prev_ok
-        u = np.full(shape, np.nan)
+        u = np.empty(shape)  # rows not solved take the fallback below
         if todo.all():
             u = self._solve(p, lo, hi, fallback, slice(None))
         elif todo.any():
@@ -575,9 +575,7 @@ class Shield:
             return None
         if proposed.shape not in ((c,), (1, c)) or previous.shape not in ((c,), (1, c)):
             return None
-        return [float(x) for x in proposed.ravel().tolist()], [
-            float(x) for x in previous.ravel().tolist()
-        ]
+        return proposed.ravel().tolist(), previous.ravel().tolist()  # Python floats
 
     def _project_one(self, p: list, prev: list) -> tuple[np.ndarray, Interventions]:
         """:meth:`project` for one env (a device's case) in Python floats: the same bounds,
@@ -642,7 +640,7 @@ class Shield:
             self._amax,
             total,
             np.array([fb], dtype=np.int8),
-            np.array([ov], dtype=np.int8),
+            np.array([ov], dtype=np.int8) if ov else None,
         )
         return np.array([u]), record
 
