@@ -87,7 +87,13 @@ def make(rule: str) -> tuple[Accountant, float, int]:
         return acc, BUDGET, 10 if rule == "ours_window10" else 1
     if rule == "omnisafe":
         acc = Accountant(
-            {"c": BUDGET}, optimizer="adam", lr=0.01, init=0.001, warmup=200, lambda_max=1e6
+            {"c": BUDGET},
+            optimizer="adam",
+            lr=0.01,
+            init=0.001,
+            warmup=200,
+            lambda_max=1e6,
+            adam_clip=None,  # OmniSafe's plain Adam
         )
         return acc, 1.0, 10
     raise ValueError(rule)

@@ -31,26 +31,108 @@ Two guards keep the price from winding up (``docs/learner.md`` measures both):
   PID terms see the clipped error (the derivative term reads the cost itself, unclipped,
   but only rises).
 
+**Adam's bounded moments** (``adam_clip``, default 10). Adam divides its first moment m by
+the root of its second moment v, an average of g^2 that forgets at b2 = 0.999 per update: one
+outlier cost G (say 1e155 against a budget of 1) puts (1 - b2) G^2 into v, and for the next
+~ln(G^2 / g^2) / (1 - b2) updates (700 000 here; 46 000 for G = 1e10) every ordinary
+gradient g moves lambda by about lr g / sqrt(v), i.e. not at all; beyond G ~ 1e154 the
+bias-corrected v overflows (beyond ~4e155 v itself), and lambda never moves again. So the
+gradient that feeds Adam's moments is bounded:
+
+    g_i = -clip(J_ci - d_i, -k s_i, k s_i),    s_i = |d_i| (1 where d_i = 0),  k: adam_clip
+
+(after ``error_clip``, if set). Adam is invariant to the scale of its gradients (up to its
+eps): while every error exceeds the bound lambda still rises by lr per update, as unclipped,
+so the clip does not slow a sustained violation; it bounds how much one outlier weighs
+against the typical errors, which are of the budget's size: in v at most as much as k^2 =
+100 updates whose error is one budget. After an outlier of any size, 20 updates at twice the
+budget each move lambda at least 46 % of the outlier-free rate and raise it half as far in
+all (72 % of the rate 100 updates on; ``tests/test_accountant.py`` measures it). For
+budget-normalised costs (the learner's default) the bound is k (1 - ``budget_margin``)
+budgets; a zero budget keeps the raw unit, as the learner's cost scale does. Errors within
+the bound are untouched, so ordinary runs are value-for-value those of plain Adam;
+``adam_clip=None`` is plain Adam (OmniSafe's).
+
+**Nothing overflows.** Whatever the (finite) cost, gains or loaded state, the update keeps
+every number finite: errors and costs are saturated at +-1e150 before use (Adam's g^2 then
+stays finite even with ``adam_clip=None``), every stored moment, EMA and PID term at
++-1e300, so no sum of them overflows and no inf - inf or 0 * inf can make a NaN. Values that
+large are far beyond any lambda_max, so the result is the clamped value it always was.
+
 ``warmup``: the first ``warmup`` updates only record the cost; lambda stays at its start and
 no state moves (OmniSafe's TD3Lag waits likewise before its multiplier learns).
 
 A NaN or infinite cost never reaches lambda: by default it raises :class:`CostError` naming
 the channel; with ``on_invalid="refuse"`` it is written in the ledger and lambda stays.
+
+**Validation.** The constructor and :class:`PIDGains` refuse what would not make sense
+(booleans are not numbers here; numpy scalars are), each with one line naming the setting,
+the value and what is allowed; :meth:`Accountant.load_state_dict` checks every key of a
+state before it changes anything, so a bad checkpoint leaves the accountant as it was.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal
 
 import numpy as np
 
+_ERR_CAP = 1e150
+"""Errors and costs are saturated here before any use: g^2 <= 1e300 cannot overflow."""
+_STATE_CAP = 1e300
+"""Every stored moment, EMA and PID term is saturated here: a sum of a few stays finite."""
+_STATE_KEYS = (
+    "names",
+    "budgets",
+    "lambdas",
+    "adam_m",
+    "adam_v",
+    "pid_p",
+    "pid_i",
+    "pid_c",
+    "pid_hist",
+    "n_updates",
+    "ledger",
+)
+
 
 class CostError(ValueError):
     """A cost handed to the accountant was NaN or infinite (the message names the channel)."""
+
+
+def _is_real(x: Any) -> bool:
+    """A real number (numpy scalars included), not a boolean."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool | np.bool_)
+
+
+def _is_int(x: Any) -> bool:
+    """An integer (numpy integers included), not a boolean."""
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool | np.bool_)
+
+
+def _finite(x: Any) -> bool:
+    """A finite real number (an integer too large for a float is not)."""
+    if not _is_real(x):
+        return False
+    try:
+        return math.isfinite(x)
+    except OverflowError:
+        return False
+
+
+def _num(x: float) -> str:
+    """A bound as the messages write it: 100 rather than 100.0, exact where it matters."""
+    s = f"{x:g}"
+    return s if float(s) == x else repr(float(x))
+
+
+def _sat(x: np.ndarray) -> np.ndarray:
+    return np.clip(x, -_STATE_CAP, _STATE_CAP)
 
 
 @dataclass(frozen=True)
@@ -80,6 +162,27 @@ class PIDGains:
     d_delay: int = 10
     """The derivative compares the smoothed cost with its value this many updates ago."""
 
+    def __post_init__(self) -> None:
+        def fail(name: str, allowed: str) -> None:
+            raise ValueError(
+                f"accountant.pid.{name}: {getattr(self, name)!r} is not allowed "
+                f"(allowed: {allowed})"
+            )
+
+        for name in ("kp", "ki", "kd"):
+            v = getattr(self, name)
+            if not (_finite(v) and v >= 0):
+                fail(name, "a finite number >= 0")
+            object.__setattr__(self, name, float(v))
+        for name in ("p_ema", "d_ema"):
+            v = getattr(self, name)
+            if not (_is_real(v) and 0 <= v < 1):
+                fail(name, "a number in [0, 1)")
+            object.__setattr__(self, name, float(v))
+        if not (_is_int(self.d_delay) and self.d_delay >= 1):
+            fail("d_delay", "an integer >= 1")
+        object.__setattr__(self, "d_delay", int(self.d_delay))
+
 
 class Accountant:
     """Dual variables that price cumulative constraints; see the module docstring."""
@@ -97,11 +200,12 @@ class Accountant:
         on_invalid: Literal["raise", "refuse"] = "raise",
         error_clip: float | None = None,
         warmup: int = 0,
+        adam_clip: float | None = 10.0,
     ) -> None:
-        if not budgets:
+        if not isinstance(budgets, Mapping) or not budgets:
             raise ValueError("an accountant needs at least one budget")
         for name, d in budgets.items():
-            if not (isinstance(d, int | float) and math.isfinite(d)):
+            if not _finite(d):
                 raise ValueError(f"budgets.{name}: {d!r} is not allowed (allowed: a finite number)")
         if method not in ("dual_ascent", "pid"):
             raise ValueError(
@@ -115,45 +219,73 @@ class Accountant:
             raise ValueError(
                 f"accountant.on_invalid: {on_invalid!r} is not allowed (allowed: raise, refuse)"
             )
-        if not (math.isfinite(lr) and lr > 0):
-            raise ValueError(f"accountant.lr: {lr!r} is not allowed (allowed: a finite number > 0)")
-        if not (lambda_max > 0):
-            raise ValueError(f"accountant.lambda_max: {lambda_max!r} is not allowed (allowed: > 0)")
-        if error_clip is not None and not (
-            isinstance(error_clip, int | float) and math.isfinite(error_clip) and error_clip > 0
-        ):
-            raise ValueError(
-                f"accountant.error_clip: {error_clip!r} is not allowed "
-                "(allowed: None or a finite number > 0)"
-            )
-        if not (isinstance(warmup, int) and not isinstance(warmup, bool) and warmup >= 0):
+        for name, v in (("lr", lr), ("lambda_max", lambda_max)):
+            if not (_finite(v) and v > 0):
+                raise ValueError(
+                    f"accountant.{name}: {v!r} is not allowed (allowed: a finite number > 0)"
+                )
+        for name, v in (("error_clip", error_clip), ("adam_clip", adam_clip)):
+            if v is not None and not (_finite(v) and v > 0):
+                raise ValueError(
+                    f"accountant.{name}: {v!r} is not allowed "
+                    "(allowed: None or a finite number > 0)"
+                )
+        if not (_is_int(warmup) and warmup >= 0):
             raise ValueError(
                 f"accountant.warmup: {warmup!r} is not allowed (allowed: an integer >= 0)"
             )
+        if pid is not None and not isinstance(pid, PIDGains):
+            raise ValueError(f"accountant.pid: {pid!r} is not allowed (allowed: None or PIDGains)")
         self.names: tuple[str, ...] = tuple(budgets)
-        self.error_clip = None if error_clip is None else float(error_clip)
-        self.warmup = int(warmup)
+        self.lambda_max = float(lambda_max)
         self.budgets = np.array([float(budgets[n]) for n in self.names])
+        self._lam = self._initial_lambdas(init)
+        self.error_clip = None if error_clip is None else float(error_clip)
+        self.adam_clip = None if adam_clip is None else float(adam_clip)
+        self.warmup = int(warmup)
         self.method = method
         self.lr = float(lr)
         self.optimizer = optimizer
-        self.lambda_max = float(lambda_max)
         self.pid = pid or PIDGains()
         self.on_invalid = on_invalid
-        init_map = init if isinstance(init, Mapping) else dict.fromkeys(self.names, init)
-        lam0 = np.array([float(init_map.get(n, 0.0)) for n in self.names])
-        if not np.all(np.isfinite(lam0)) or np.any(lam0 < 0):
-            raise ValueError("accountant.init: multipliers must start finite and >= 0")
-        self._lam = np.minimum(lam0, self.lambda_max)
         k = len(self.names)
         self._adam_m = np.zeros(k)
         self._adam_v = np.zeros(k)
         self._pid_p = np.zeros(k)
         self._pid_i = np.zeros(k)
         self._pid_c = np.zeros(k)
-        self._pid_hist: deque[np.ndarray] = deque(maxlen=max(1, self.pid.d_delay))
+        self._pid_hist: deque[np.ndarray] = deque(maxlen=self.pid.d_delay)
         self.n_updates = 0
         self.ledger: list[LedgerEntry] = []
+
+    def _initial_lambdas(self, init: Any) -> np.ndarray:
+        allowed = f"a finite number in [0, {_num(self.lambda_max)}]"
+        if isinstance(init, Mapping):
+            unknown = [n for n in init if n not in self.names]
+            if unknown:
+                raise ValueError(
+                    f"accountant.init.{unknown[0]}: no such channel "
+                    f"(allowed: {', '.join(self.names)})"
+                )
+            values = {f"accountant.init.{n}": init.get(n, 0.0) for n in self.names}
+        else:
+            values = {"accountant.init": init}
+        for path, v in values.items():
+            if not (_finite(v) and 0 <= v <= self.lambda_max):
+                raise ValueError(f"{path}: {v!r} is not allowed (allowed: {allowed})")
+        if isinstance(init, Mapping):
+            return np.array([float(init.get(n, 0.0)) for n in self.names])
+        return np.full(len(self.names), float(init))
+
+    @property
+    def _adam_bound(self) -> np.ndarray:
+        """The bound k s_i on the error Adam's moments see (module docstring); capped so that
+        its square stays finite."""
+        if self.adam_clip is None:
+            return np.full(len(self.names), _ERR_CAP)
+        scale = np.where(self.budgets != 0, np.abs(self.budgets), 1.0)
+        with np.errstate(over="ignore"):
+            return np.minimum(self.adam_clip * scale, _ERR_CAP)
 
     # ---- reading -----------------------------------------------------------------------
     @property
@@ -201,15 +333,20 @@ class Accountant:
                 f"non-finite episode cost for channel(s) {', '.join(bad)}; multipliers unchanged"
             )
         before = self._lam.copy()
-        err = np.where(valid, costs - self.budgets, 0.0)
+        # Saturated at +-1e150 (module docstring); J_c - d past 1e308 is +-inf, then clipped.
+        seen = np.where(valid, costs, 0.0)
+        with np.errstate(over="ignore"):
+            err = np.where(valid, np.clip(seen - self.budgets, -_ERR_CAP, _ERR_CAP), 0.0)
+        seen = np.clip(seen, -_ERR_CAP, _ERR_CAP)
         if self.error_clip is not None:
             err = np.clip(err, -self.error_clip, self.error_clip)
-        if self.n_updates < self.warmup:
-            new = before  # warming up: the cost is recorded, the price waits
-        elif self.method == "dual_ascent":
-            new = self._dual_step(err, valid)
-        else:
-            new = self._pid_step(err, np.where(valid, costs, 0.0), valid)
+        with np.errstate(over="ignore"):  # a product past 1e308 is inf, then clamped
+            if self.n_updates < self.warmup:
+                new = before  # warming up: the cost is recorded, the price waits
+            elif self.method == "dual_ascent":
+                new = self._dual_step(err, valid)
+            else:
+                new = self._pid_step(err, seen, valid)
         new = np.where(valid, np.clip(new, 0.0, self.lambda_max), before)
         self._lam = new
         self.n_updates += 1
@@ -230,11 +367,15 @@ class Accountant:
     def _dual_step(self, err: np.ndarray, valid: np.ndarray) -> np.ndarray:
         if self.optimizer == "sgd":
             return self._lam + self.lr * err
-        # Adam on the loss -lambda * (J_c - d), whose gradient in lambda is -(J_c - d).
+        # Adam on the loss -lambda * (J_c - d), whose gradient in lambda is -(J_c - d), with
+        # the error bounded first (module docstring: one outlier cannot freeze v).
         b1, b2, eps = 0.9, 0.999, 1e-8
-        g = -err
-        m = np.where(valid, b1 * self._adam_m + (1 - b1) * g, self._adam_m)
-        v = np.where(valid, b2 * self._adam_v + (1 - b2) * g * g, self._adam_v)
+        bound = self._adam_bound
+        g = -np.clip(err, -bound, bound)
+        m = np.where(valid, _sat(b1 * self._adam_m + (1 - b1) * g), self._adam_m)
+        v = np.where(
+            valid, np.minimum(b2 * self._adam_v + (1 - b2) * g * g, _STATE_CAP), self._adam_v
+        )
         self._adam_m, self._adam_v = m, v
         t = self.n_updates + 1 - self.warmup
         step = self.lr * (m / (1 - b1**t)) / (np.sqrt(v / (1 - b2**t)) + eps)
@@ -242,15 +383,17 @@ class Accountant:
 
     def _pid_step(self, err: np.ndarray, costs: np.ndarray, valid: np.ndarray) -> np.ndarray:
         g = self.pid
-        self._pid_p = np.where(valid, g.p_ema * self._pid_p + (1 - g.p_ema) * err, self._pid_p)
+        p = _sat(g.p_ema * self._pid_p + (1 - g.p_ema) * err)
+        self._pid_p = np.where(valid, p, self._pid_p)
         # Anti-windup: the integral never holds more than the multiplier can use.
         integral = np.clip(self._pid_i + g.ki * err, 0.0, self.lambda_max)
         self._pid_i = np.where(valid, integral, self._pid_i)
-        self._pid_c = np.where(valid, g.d_ema * self._pid_c + (1 - g.d_ema) * costs, self._pid_c)
+        c = _sat(g.d_ema * self._pid_c + (1 - g.d_ema) * costs)
+        self._pid_c = np.where(valid, c, self._pid_c)
         oldest = self._pid_hist[0] if self._pid_hist else np.zeros_like(self._pid_c)
-        d = np.maximum(0.0, self._pid_c - oldest)
+        d = _sat(np.maximum(0.0, self._pid_c - oldest))
         self._pid_hist.append(self._pid_c.copy())
-        return g.kp * self._pid_p + self._pid_i + g.kd * d
+        return _sat(g.kp * self._pid_p) + self._pid_i + _sat(g.kd * d)
 
     # ---- persistence -------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -270,18 +413,133 @@ class Accountant:
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore from :meth:`state_dict` (channels must match)."""
-        if list(state["names"]) != list(self.names):
+        """Restore from :meth:`state_dict` (channels must match).
+
+        Every key is checked before anything changes: on a :class:`ValueError` (one line
+        naming the key, the value and what is allowed) the accountant is as it was.
+        """
+        if not isinstance(state, Mapping):
+            raise ValueError(
+                f"accountant state: {type(state).__name__} is not allowed (allowed: a mapping)"
+            )
+        missing = [k for k in _STATE_KEYS if k not in state]
+        if missing:
+            raise ValueError(f"accountant state: {missing[0]} is missing")
+        unknown = [k for k in state if k not in _STATE_KEYS]
+        if unknown:
+            raise ValueError(
+                f"accountant state: unknown key {unknown[0]!r} (allowed: {', '.join(_STATE_KEYS)})"
+            )
+        names = state["names"]
+        if not isinstance(names, Sequence) or isinstance(names, str):
+            raise ValueError(f"accountant channels differ: {names!r} vs {list(self.names)}")
+        if list(names) != list(self.names):
             raise ValueError(f"accountant channels differ: {state['names']} vs {list(self.names)}")
-        self.budgets = np.array(state["budgets"], dtype=float)
-        self._lam = np.array(state["lambdas"], dtype=float)
-        self._adam_m = np.array(state["adam_m"], dtype=float)
-        self._adam_v = np.array(state["adam_v"], dtype=float)
-        self._pid_p = np.array(state["pid_p"], dtype=float)
-        self._pid_i = np.array(state["pid_i"], dtype=float)
-        self._pid_c = np.array(state["pid_c"], dtype=float)
-        self._pid_hist = deque(
-            (np.array(h, dtype=float) for h in state["pid_hist"]), maxlen=max(1, self.pid.d_delay)
+        k, top = len(self.names), self.lambda_max
+        in_cap = f"a finite number in [0, {_num(top)}]"
+        vec = {
+            "budgets": _vector(state["budgets"], "budgets", k, "a finite number"),
+            "lambdas": _vector(state["lambdas"], "lambdas", k, in_cap, 0.0, top),
+            "adam_m": _vector(state["adam_m"], "adam_m", k, "a finite number"),
+            "adam_v": _vector(state["adam_v"], "adam_v", k, "a finite number >= 0", 0.0),
+            "pid_p": _vector(state["pid_p"], "pid_p", k, "a finite number"),
+            "pid_i": _vector(state["pid_i"], "pid_i", k, in_cap, 0.0, top),
+            "pid_c": _vector(state["pid_c"], "pid_c", k, "a finite number"),
+        }
+        hist = state["pid_hist"]
+        delay = self.pid.d_delay
+        if not _is_list(hist):
+            raise ValueError(
+                f"accountant state: pid_hist = {_short(hist)} is not allowed "
+                f"(allowed: a list of at most {delay} (pid.d_delay) lists of {k} numbers)"
+            )
+        if len(hist) > delay:
+            raise ValueError(
+                f"accountant state: pid_hist has {len(hist)} entries "
+                f"(allowed: at most {delay}, pid.d_delay)"
+            )
+        rows = [_vector(h, f"pid_hist[{j}]", k, "a finite number") for j, h in enumerate(hist)]
+        n = state["n_updates"]
+        if not (_is_int(n) and n >= 0):
+            raise ValueError(
+                f"accountant state: n_updates = {n!r} is not allowed (allowed: an integer >= 0)"
+            )
+        raw_ledger = state["ledger"]
+        if not _is_list(raw_ledger):
+            raise ValueError(
+                f"accountant state: ledger = {_short(raw_ledger)} is not allowed "
+                "(allowed: a list of ledger entries)"
+            )
+        ledger = [_ledger_entry(e, f"ledger[{j}]", self.names) for j, e in enumerate(raw_ledger)]
+        # All checked: only now does anything change.
+        self.budgets = vec["budgets"]
+        self._lam = vec["lambdas"]
+        self._adam_m = vec["adam_m"]
+        self._adam_v = vec["adam_v"]
+        self._pid_p = vec["pid_p"]
+        self._pid_i = vec["pid_i"]
+        self._pid_c = vec["pid_c"]
+        self._pid_hist = deque(rows, maxlen=delay)
+        self.n_updates = int(n)
+        self.ledger = ledger
+
+
+# ---- checking a loaded state ---------------------------------------------------------------
+def _is_list(x: Any) -> bool:
+    return isinstance(x, Sequence | np.ndarray) and not isinstance(x, str | bytes)
+
+
+def _short(x: Any) -> str:
+    s = repr(x)
+    return s if len(s) <= 60 else s[:57] + "..."
+
+
+def _vector(
+    x: Any, key: str, k: int, allowed: str, lo: float = -math.inf, hi: float = math.inf
+) -> np.ndarray:
+    """``x`` as a float array of ``k`` finite numbers in [lo, hi], else a ValueError."""
+    if not _is_list(x) or len(x) != k:
+        raise ValueError(
+            f"accountant state: {key} = {_short(x)} is not allowed "
+            f"(allowed: a list of {k} numbers, one per channel)"
         )
-        self.n_updates = int(state["n_updates"])
-        self.ledger = [LedgerEntry(**e) for e in state["ledger"]]
+    for i, v in enumerate(x):
+        if not (_finite(v) and lo <= v <= hi):
+            raise ValueError(
+                f"accountant state: {key}[{i}] = {v!r} is not allowed (allowed: {allowed})"
+            )
+    return np.array([float(v) for v in x])
+
+
+def _ledger_entry(e: Any, key: str, names: tuple[str, ...]) -> LedgerEntry:
+    """One ledger entry from its :func:`dataclasses.asdict` form, else a ValueError."""
+    want = [f.name for f in fields(LedgerEntry)]
+    if not isinstance(e, Mapping) or set(e) - set(want) or set(want[:-1]) - set(e):
+        raise ValueError(
+            f"accountant state: {key} = {_short(e)} is not allowed "
+            f"(allowed: a mapping with keys {', '.join(want)})"
+        )
+    checks = {
+        "update": (_is_int(e["update"]) and e["update"] >= 1, "an integer >= 1"),
+        "channel": (e["channel"] in names, f"one of {', '.join(names)}"),
+        "cost": (_is_real(e["cost"]), "a number (NaN or infinite when refused)"),
+        "budget": (_finite(e["budget"]), "a finite number"),
+        "lambda_before": (_finite(e["lambda_before"]), "a finite number"),
+        "lambda_after": (_finite(e["lambda_after"]), "a finite number"),
+        "refused": (isinstance(e.get("refused", False), bool | np.bool_), "true or false"),
+    }
+    for name, (ok, allowed) in checks.items():
+        if not ok:
+            raise ValueError(
+                f"accountant state: {key}.{name} = {e.get(name)!r} is not allowed "
+                f"(allowed: {allowed})"
+            )
+    return LedgerEntry(
+        update=int(e["update"]),
+        channel=str(e["channel"]),
+        cost=float(e["cost"]),
+        budget=float(e["budget"]),
+        lambda_before=float(e["lambda_before"]),
+        lambda_after=float(e["lambda_after"]),
+        refused=bool(e.get("refused", False)),
+    )

@@ -170,6 +170,23 @@ def test_config_refuses_a_cost_window_on_per_step_budgets_and_unpriced_determini
         PPOLagConfig(lambda_warmup=-1)
 
 
+def test_config_bounds_adam_and_refuses_a_start_above_the_cap():
+    from neuromod.learn.lagrangian import make_accountant
+
+    for cls in (PPOLagConfig, TD3LagConfig):
+        with pytest.raises(ConfigError, match="lambda_adam_clip"):
+            cls(lambda_adam_clip=0.0)
+        with pytest.raises(ConfigError, match="lambda_init"):
+            cls(lambda_init=200.0, lambda_max=100.0)
+    cfg = PPOLagConfig(accountant="dual_ascent", lambda_optimizer="adam")
+    acc = make_accountant(cfg, {"energy": 0.5})
+    acc.update({"energy": 1e155})  # one outlier episode, then ordinary ones above budget
+    before = acc.multipliers["energy"]
+    for _ in range(20):
+        acc.update({"energy": 2.0})
+    assert acc.multipliers["energy"] - before > 0.15  # the price still moves (0.09 unclipped)
+
+
 # ---- the sign and weight of lambda in the actors' objectives ----------------------------------
 def test_priced_advantage_standardises_the_reward_advantage_and_centres_costs_first():
     acc = Accountant({"a": 1.0, "b": 1.0}, init={"a": 2.0, "b": 0.5})

@@ -139,6 +139,10 @@ class LearnerConfig:
     """PID Lagrangian: EMA factor of the cost the derivative uses."""
     pid_d_delay: int = 5
     """PID Lagrangian: the derivative compares with the smoothed cost this many updates ago."""
+    lambda_adam_clip: float | None = 10.0
+    """With ``lambda_optimizer="adam"``: the error that feeds Adam's moments is clipped to
+    +-this times the budget (in the accountant's units), so one outlier episode cannot freeze
+    the price for thousands of updates (safety.accountant). None: plain Adam."""
     lambda_error_clip: float | None = None
     """The budget error J_c - d the multiplier update sees is clipped to +-this (in the
     accountant's units: 1 with ``cost_scale="budget"`` makes rising and falling equally fast,
@@ -407,6 +411,10 @@ class TD3LagConfig:
     """PID Lagrangian: EMA factor of the cost the derivative uses."""
     pid_d_delay: int = 5
     """PID Lagrangian: the derivative compares with the smoothed cost this many epochs ago."""
+    lambda_adam_clip: float | None = 10.0
+    """With ``lambda_optimizer="adam"``: the error that feeds Adam's moments is clipped to
+    +-this times the budget (in the accountant's units), so one outlier episode cannot freeze
+    the price for thousands of updates (safety.accountant). None: plain Adam."""
     lambda_error_clip: float | None = 1.0
     """The budget error J_c - d the multiplier update sees is clipped to +-this (accountant
     units; 1 with ``cost_scale="budget"``): without it one exploring episode at 40 times the
@@ -593,6 +601,10 @@ def _check_price(cfg: Any) -> None:
     centring and evaluation."""
     if cfg.lambda_error_clip is not None:
         _positive(cfg, "lambda_error_clip")
+    if cfg.lambda_adam_clip is not None:
+        _positive(cfg, "lambda_adam_clip")
+    if _number(cfg.lambda_init) and _number(cfg.lambda_max) and cfg.lambda_init > cfg.lambda_max:
+        _fail("lambda_init", cfg.lambda_init, f"<= lambda_max ({cfg.lambda_max:g})")
     _nonneg_int(cfg, "lambda_warmup", "cost_window", "eval_every")
     m = cfg.budget_margin
     if isinstance(m, bool) or not isinstance(m, int | float) or not (0.0 <= m < 1.0):

@@ -81,6 +81,7 @@ def make_accountant(cfg: LearnerConfig, budgets: dict[str, float]) -> Accountant
         init=cfg.lambda_init,
         lambda_max=cfg.lambda_max,
         error_clip=cfg.lambda_error_clip,
+        adam_clip=cfg.lambda_adam_clip,
         warmup=cfg.lambda_warmup,
         pid=PIDGains(
             kp=cfg.pid_kp,
