@@ -589,9 +589,16 @@ def evaluate_cmd(
     s = _load(scenario, seed)
     name = LEARNED if controller in (LEARNED, s.learner.algo, "ppo_lag", "a2c_lag") else controller
     if name not in CONTROLLER_NAMES:
-        fail(
-            f"--controller: {controller!r} is not allowed (allowed: {', '.join(CONTROLLER_NAMES)})"
-        )
+        from neuromod.controllers import make_controller
+
+        try:  # an outside controller (import path or entry point), built once up front
+            lim = None if s.is_walker else s.stimulation_limits()
+            if lim is not None:
+                make_controller(
+                    name, s.compare.params.get(name), limits=lim, dt_s=s.patients.dt_s or 0.02
+                ).reset(1)
+        except Exception as e:  # noqa: BLE001 - whatever the outside controller raises
+            fail(f"--controller: {e}")
     if s.is_walker and name != LEARNED:
         fail(
             f"--controller: {controller!r} is not allowed (allowed: learned; baselines do not apply to walker tasks)"
@@ -686,30 +693,154 @@ def report_cmd(
 @app.command("view")
 def view_cmd(
     run_dir: Annotated[Path, typer.Argument(help="A run directory (from `neuromod run`).")],
+    web: Annotated[
+        bool,
+        typer.Option(
+            "--web", help="Serve the recording to a browser (until Ctrl-C) instead of a window."
+        ),
+    ] = False,
+    port: Annotated[
+        int | None,
+        typer.Option(
+            "--port", min=1, max=65535, help="With --web: the web viewer's port (default 9090)."
+        ),
+    ] = None,
+    grpc_port: Annotated[
+        int | None,
+        typer.Option(
+            "--grpc-port",
+            min=1,
+            max=65535,
+            help="With --web: the port the browser fetches the recording from (default 9876).",
+        ),
+    ] = None,
+    bind: Annotated[
+        str | None,
+        typer.Option(
+            "--bind",
+            help="With --web: the address to listen on (default 127.0.0.1, this machine only; "
+            "0.0.0.0 for every interface).",
+        ),
+    ] = None,
 ) -> None:
-    """Open the run's Rerun recording (episodes.rrd), or say how where there is no display."""
+    """Open the run's Rerun recording (episodes.rrd) in a viewer window, or serve it to a
+    browser with --web."""
     import shutil
     import subprocess
 
+    for flag, value in (("--port", port), ("--grpc-port", grpc_port), ("--bind", bind)):
+        if value is not None and not web:
+            fail(f"{flag}: only with --web")
     rrd = _run_dir(run_dir) / "episodes.rrd"
     if not rrd.exists():
         fail(f"{rrd}: no such file (the run had outputs.rerun = false, or did not get that far)")
     _check_magic(rrd, b"RRF", "a Rerun recording")
     exe = Path(sys.executable).with_name("rerun")
     exe_s = str(exe) if exe.exists() else shutil.which("rerun")
+    if exe_s is None:
+        fail("the `rerun` viewer is not installed (pip install rerun-sdk)")
+    if web:
+        _serve_web(rrd, exe_s, bind, port, grpc_port)
+        return
     display = sys.platform in ("darwin", "win32") or bool(
         os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
     )
-    if exe_s is None:
-        fail("the `rerun` viewer is not installed (pip install rerun-sdk)")
     if not display:
-        print(f"no display here. On a machine with one: rerun {rrd}")
-        print(
-            f"or serve it to a browser from here: rerun --serve-web {rrd}  (then open the printed URL, e.g. through an SSH tunnel)"
+        fail(
+            f"no display here (DISPLAY and WAYLAND_DISPLAY are unset): `neuromod view {run_dir} "
+            f"--web` serves it to a browser, or open {rrd} with `rerun` on a machine with one"
         )
-        return
     subprocess.Popen([exe_s, str(rrd)])
     print(f"opened {rrd} in the Rerun viewer")
+
+
+def _serve_web(
+    rrd: Path, exe: str, bind: str | None, port: int | None, grpc_port: int | None
+) -> None:
+    """`view --web`: serve ``rrd`` until Ctrl-C (exit 130) or SIGTERM (exit 143)."""
+    import ipaddress
+    import signal
+    import threading
+
+    from neuromod.telemetry import rerun_view as rv
+
+    bind = "127.0.0.1" if bind is None else bind.strip()
+    try:
+        bind = str(ipaddress.ip_address(bind))
+    except ValueError:
+        fail(
+            f"--bind: {bind!r} is not allowed (allowed: an IP address of this machine, e.g. "
+            "127.0.0.1 for this machine only, or 0.0.0.0 for every interface)"
+        )
+    port = rv.WEB_VIEWER_PORT if port is None else port
+    grpc_port = rv.GRPC_PORT if grpc_port is None else grpc_port
+    if port == grpc_port:
+        fail(f"--grpc-port: {grpc_port} is not allowed (allowed: a port other than --port)")
+    problems = []
+    for flag, p in (("--port", port), ("--grpc-port", grpc_port)):
+        why = rv.port_problem(bind, p)
+        if why == "already in use":
+            problems.append(
+                f"{flag}: {p} is already in use on {bind} "
+                f"(allowed: a free port, e.g. {flag} {rv.free_port(bind)})"
+            )
+        elif why is not None:
+            problems.append(f"--bind: cannot listen on {bind} ({why})")
+    if problems:
+        _fail_lines(list(dict.fromkeys(problems)))
+    viewer = rv.WebViewer(rrd, bind=bind, port=port, grpc_port=grpc_port, executable=exe)
+
+    def _terminate(signum: int, frame: Any) -> None:
+        raise _Stopped(signum)
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
+    try:
+        try:
+            viewer.start()
+        except rv.WebViewerError as e:
+            print(f"error: {e}", file=sys.stderr)
+            raise typer.Exit(1) from None
+        ip = ipaddress.ip_address(bind)
+        where = (
+            "this machine only"
+            if ip.is_loopback
+            else f"every interface ({bind})"
+            if ip.is_unspecified
+            else bind
+        )
+        print(f"serving {rrd} to a browser on {where} (Ctrl-C to stop); open:", flush=True)
+        for url in viewer.urls:
+            print(url, flush=True)
+        if ip.is_loopback:
+            at = f"[{bind}]" if ip.version == 6 else bind
+            print(
+                f"from another machine: ssh -L {port}:{at}:{port} "
+                f"-L {grpc_port}:{at}:{grpc_port} THIS_HOST, then open the URL there",
+                file=sys.stderr,
+                flush=True,
+            )
+        status = viewer.wait()
+        print(f"error: `rerun --serve-web` stopped by itself (status {status})", file=sys.stderr)
+        raise typer.Exit(1)
+    except KeyboardInterrupt:
+        code = 128 + signal.SIGINT
+    except _Stopped as e:
+        code = 128 + e.signum
+    finally:
+        if main_thread and previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+        viewer.stop()
+    print("stopped serving", file=sys.stderr, flush=True)
+    raise typer.Exit(code)
+
+
+class _Stopped(Exception):
+    """SIGTERM while `view --web` serves."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
 
 
 @app.command("sweep")
@@ -911,6 +1042,64 @@ def scenarios_cmd() -> None:
         learner = s.learner.algo if s.has_learner else "no learner"
         line = f"{path.stem:20s} {s.patients.model:15s} {learner:10s} {s.description}"
         print(line.rstrip())
+
+
+@app.command("export")
+def export_cmd(
+    run_dir: Annotated[Path, typer.Argument(help="A run directory (from `neuromod run`).")],
+    fmt: Annotated[
+        str,
+        typer.Option(
+            "--format",
+            help="bids: an iEEG-BIDS dataset (mne-bids, BrainVision), one recording per "
+            "episode; nwb: one NWB file (pynwb). Needs the data extra.",
+        ),
+    ],
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="Output directory (default RUN_DIR/export/<format>)."),
+    ] = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an earlier export there.")
+    ] = False,
+) -> None:
+    """Export the run's logged evaluation episodes (episodes.mcap) as iEEG-BIDS or NWB: the
+    per-period biomarker (measured, estimated, true), the proposed and applied amplitudes
+    and the shield's interventions (docs/data.md). The raw LFP is not logged, so not exported."""
+    from neuromod.data import (
+        FORMATS,
+        EpisodesError,
+        ExportError,
+        MissingExtraError,
+        default_out,
+        export_run,
+    )
+
+    if fmt not in FORMATS:
+        fail(f"--format: {fmt!r} is not allowed (allowed: {', '.join(FORMATS)})")
+    _run_dir(run_dir)
+    mcap = run_dir / "episodes.mcap"
+    if not mcap.exists():
+        fail(
+            f"{mcap}: no such file (allowed: a run directory with its telemetry; the run had "
+            "outputs.mcap = false, or did not get that far)"
+        )
+    _check_magic(mcap, b"\x89MCAP", "an MCAP recording")
+    target = out if out is not None else default_out(run_dir, fmt)
+    _writable_dir(target, "--out" if out is not None else None)
+    try:
+        result = export_run(run_dir, fmt, target, overwrite=overwrite)
+    except MissingExtraError as e:
+        fail(str(e))
+    except (EpisodesError, ExportError) as e:
+        fail(str(e))
+    n = len(result.episodes)
+    what = f"{n} episode{'s' if n != 1 else ''}"
+    if fmt == "bids":
+        print(f"wrote {what} as iEEG-BIDS recordings (one per episode)")
+    else:
+        print(f"wrote {what} to one NWB file")
+    print(result.out)
 
 
 if __name__ == "__main__":  # pragma: no cover

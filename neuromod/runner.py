@@ -135,11 +135,44 @@ def env_kwargs(s: Scenario, role: str) -> dict[str, Any]:
         ),
         "model_overrides": dict(s.patients.overrides),
     }
+    if s.is_outside_model:  # the generic id: model= names it
+        kw["model"] = s.patients.model
     if s.patients.scale:
         kw["model_overrides"]["param_scale"] = dict(s.patients.scale)
     if s.patients.dt_s is not None:
         kw["dt_s"] = s.patients.dt_s
     return kw
+
+
+def controller_params(resolved: Scenario, name: str) -> Any:
+    """A controller's parameters: the baseline's table, or an outside controller's
+    ``compare.params`` entry."""
+    from neuromod.controllers import is_plugin
+
+    if is_plugin(name):
+        return resolved.compare.params.get(name, {})
+    return getattr(resolved.baselines, name)
+
+
+def patient_model_origin(s: Scenario) -> dict[str, Any]:
+    """The model the run actually used: its name, module, class, distribution and version
+    (``patient_models.origin``); walkers: the env id."""
+    if s.is_walker:
+        return {"spec": s.patients.model, "name": s.patients.model, "via": "walker task"}
+    import patient_models
+
+    return patient_models.origin(s.patients.model)
+
+
+def plugin_origins(s: Scenario) -> dict[str, Any]:
+    """Every outside controller the scenario names, with where it came from."""
+    from neuromod.controllers import is_plugin, resolve_controller
+
+    out = {}
+    for name in s.controllers():
+        if is_plugin(name):
+            out[name] = resolve_controller(name)[1]
+    return out
 
 
 def make_env(s: Scenario, role: str, num_envs: int | None = None, first_patient: int = 0):
@@ -435,6 +468,14 @@ class NeuromodEvaluator:
                             reasons=None
                             if why is None
                             else [r for r, on in zip(INPUT_REASONS, why[p], strict=True) if on],
+                        )
+                        self.recorder.log_lfp(
+                            label,
+                            p,
+                            ep,
+                            t * self.dt_s,
+                            self.loop.patients.lfp[p],  # the sensed LFP: the device's input
+                            self.loop.patients.lfp_rate_hz,
                         )
                 self.progress.advance(key, n)
             if offline is not None and lfp:
@@ -773,6 +814,9 @@ class NullRecorder:
     def log_episode(self, *a: Any, **k: Any) -> None:
         pass
 
+    def log_lfp(self, *a: Any, **k: Any) -> None:
+        pass
+
     def log_training(self, *a: Any, **k: Any) -> None:
         pass
 
@@ -788,7 +832,10 @@ def open_recorder(s: Scenario, run_dir: Path, live: bool) -> Any:
         from neuromod.telemetry import RunRecorder
     except ImportError:
         return NullRecorder()
-    return RunRecorder(run_dir, rerun=s.outputs.rerun, live=live)
+    origin = patient_model_origin(s)
+    meta = {"scenario": s.name, "env_id": s.env_id}
+    meta.update({f"patient_model.{k}": str(v) for k, v in origin.items() if v is not None})
+    return RunRecorder(run_dir, rerun=s.outputs.rerun, live=live, metadata=meta)
 
 
 def build_report(run_dir: Path) -> tuple[Path, Path]:
@@ -889,6 +936,8 @@ class Run:
             "seed": s.seed,
             "held_out_seed": s.held_out_seed if not s.is_walker else None,
             "env_id": s.env_id,
+            "patient_model": patient_model_origin(s),
+            "plugins": plugin_origins(s),
             "complete": False,
             "interrupted": False,
             "versions": versions(),
@@ -1066,7 +1115,7 @@ def _evaluate_all(
                 m["lambda_trajectory"] = [[u, lam] for u, lam in trajectory]
         else:
             label = name
-            params = getattr(resolved.baselines, name)
+            params = controller_params(resolved, name)
             ctrl = make_controller(name, params, limits=evaluator.limits, dt_s=evaluator.dt_s)
             ev = evaluator.evaluate(label, ctrl)
             m = evaluator.metrics(ev, s.budget_map())

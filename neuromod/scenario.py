@@ -50,7 +50,9 @@ ENV_IDS: dict[str, str] = {
     "walker2d_v4": "neuromod/SafeWalker2dVelocity-v1",
     "ant_v4": "neuromod/SafeAntVelocity-v1",
 }
-"""The gymnasium id each ``patients.model`` runs on."""
+"""The gymnasium id each built-in ``patients.model`` runs on."""
+GENERIC_ENV_ID = "neuromod/Patient-v0"
+"""The env id for any patient model, built-in or outside (``model=`` names it)."""
 
 HELD_OUT_SEED_OFFSET = 1_000_000
 """Held-out patients are drawn with seed ``seed + HELD_OUT_SEED_OFFSET`` (training: ``seed``);
@@ -71,17 +73,10 @@ class _Strict(BaseModel):
 class Patients(_Strict):
     """Which simulated patients (or walker), how many, and how varied."""
 
-    model: Literal[
-        "pavlides",
-        "kuramoto",
-        "epileptor",
-        "linear",
-        "walker2d",
-        "ant",
-        "bipedal_walker",
-        "walker2d_v4",
-        "ant_v4",
-    ]
+    model: str
+    """A built-in model (pavlides, kuramoto, epileptor, linear, or a walker), an outside
+    patient model by import path (``"my_models.wilson_cowan:WilsonCowan"``) or by the name of
+    an entry point of group ``neuromod.patient_models`` (docs/bring_your_own.md)."""
     train: int = Field(8, ge=1, le=4096)
     """Training patients (walkers: training env copies)."""
     held_out: int = Field(8, ge=1, le=4096)
@@ -96,6 +91,19 @@ class Patients(_Strict):
     for robustness checks."""
     dt_s: float | None = Field(None, gt=0.0, le=1.0)
     """Control period, s (None: the model's, 20 ms for most)."""
+
+    @field_validator("model")
+    @classmethod
+    def _model(cls, v: str) -> str:
+        if v in NEUROMOD_MODELS or v in WALKER_MODELS:
+            return v
+        import patient_models
+
+        try:
+            patient_models.resolve(v)
+        except patient_models.PluginError as e:
+            raise ValueError(str(e)) from None
+        return v
 
 
 class Sensor(_Strict):
@@ -184,20 +192,29 @@ class Compare(_Strict):
     """Which controllers to evaluate."""
 
     controllers: list[str] | None = None
-    """Names from off, cdbs, single_threshold, dual_threshold, pi, learned (None: every
-    baseline, plus learned where there is a learner; walkers: learned only)."""
+    """Names from off, cdbs, single_threshold, dual_threshold, pi, learned, or outside
+    controllers by import path (``"my_ctrl:Proportional"``) or entry point of group
+    ``neuromod.controllers`` (None: every baseline, plus learned where there is a learner;
+    walkers: learned only)."""
     checkpoint: str | None = None
     """A trained policy to evaluate as ``learned`` without training (path)."""
+    params: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    """Keyword arguments of each outside controller, by its name in ``controllers``."""
 
     @field_validator("controllers")
     @classmethod
     def _names(cls, v: list[str] | None) -> list[str] | None:
         if v is None:
             return v
-        allowed = (*BASELINE_NAMES, LEARNED)
+        from neuromod.controllers import resolve_controller
+
         for name in v:
-            if name not in allowed:
-                raise ValueError(f"{name!r} is not a controller (allowed: {', '.join(allowed)})")
+            if name in (*BASELINE_NAMES, LEARNED):
+                continue
+            try:
+                resolve_controller(name)
+            except ValueError as e:
+                raise ValueError(str(e)) from None
         if len(set(v)) != len(v):
             raise ValueError(f"{v!r} is not allowed (allowed: each controller at most once)")
         if not v:
@@ -267,7 +284,14 @@ class Scenario(_Strict):
 
     @property
     def env_id(self) -> str:
-        return ENV_IDS[self.patients.model]
+        """The gymnasium id: the model's task, or the generic ``neuromod/Patient-v0`` for an
+        outside model (``model=`` then names it)."""
+        return ENV_IDS.get(self.patients.model, GENERIC_ENV_ID)
+
+    @property
+    def is_outside_model(self) -> bool:
+        """The patient model is not one of the built-ins (an import path or entry point)."""
+        return self.patients.model not in ENV_IDS
 
     @property
     def held_out_seed(self) -> int:
@@ -546,6 +570,8 @@ def _semantic_problems(s: Scenario, limits: Any) -> list[Problem]:
         out += _sensor_problems(s)
         if limits is not None:
             out += _amplitude_problems(s, limits)
+            out += _outside_model_problems(s, limits)
+            out += _outside_controller_problems(s, limits)
     ctrl = s.compare.controllers
     wants_learned = ctrl is None or LEARNED in ctrl
     if ctrl is not None and LEARNED in ctrl and not (s.has_learner or s.compare.checkpoint):
@@ -596,6 +622,57 @@ def _overrides_problems(s: Scenario) -> list[Problem]:
             ]
         return [Problem("patients.overrides", msg)]
     return []
+
+
+def _outside_model_problems(s: Scenario, limits: Any) -> list[Problem]:
+    """An outside model is built and stepped once, unstimulated and stimulated, up front:
+    a model that cannot simulate one patient is a scenario error, not a crash mid-run."""
+    if not s.is_outside_model:
+        return []
+    import numpy as np
+
+    import patient_models
+
+    try:
+        m = patient_models.make(
+            s.patients.model, n_patients=1, seed=0, n_channels=limits.n_channels
+        )
+        m.reset(seed=0)
+        z = m.step(np.asarray(limits.upper_ma, float)[None, :])
+        if np.shape(z) != (1, m.n_biomarkers):
+            raise ValueError(f"step returned shape {np.shape(z)}, not (1, {m.n_biomarkers})")
+    except Exception as e:  # noqa: BLE001 - whatever the outside model raises
+        return [
+            Problem(
+                "patients.model",
+                f"{s.patients.model!r}: one patient could not be simulated "
+                f"({type(e).__name__}: {e})",
+            )
+        ]
+    return []
+
+
+def _outside_controller_problems(s: Scenario, limits: Any) -> list[Problem]:
+    """Outside controllers are built once with their params, up front."""
+    from neuromod.controllers import is_plugin, make_controller
+
+    names = s.compare.controllers or []
+    out = [
+        Problem(f"compare.params.{k}", f"not an outside controller in compare.controllers ({k!r})")
+        for k in s.compare.params
+        if k not in names or not is_plugin(k)
+    ]
+    dt = s.patients.dt_s or 0.02
+    for name in names:
+        if not is_plugin(name):
+            continue
+        try:
+            ctrl = make_controller(name, s.compare.params.get(name), limits=limits, dt_s=dt)
+            ctrl.reset(1)
+        except Exception as e:  # noqa: BLE001 - whatever the outside controller raises
+            msg = str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}"
+            out.append(Problem("compare.controllers", msg if name in msg else f"{name!r}: {msg}"))
+    return out
 
 
 def _sensor_problems(s: Scenario) -> list[Problem]:

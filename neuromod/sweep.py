@@ -69,6 +69,7 @@ from neuromod.runner import (
     QuietProgress,
     RunError,
     _Acc,
+    controller_params,
     learner_config,
     versions,
     write_json,
@@ -700,7 +701,7 @@ def _chunk_task(task: _ChunkTask) -> dict[str, Any]:
         if name == LEARNED:
             done = ev.evaluate(s.learned_name, load_learned(task.checkpoint))
         else:
-            p = getattr(s.resolved().baselines, name)
+            p = controller_params(s.resolved(), name)
             done = ev.evaluate(name, make_controller(name, p, limits=ev.limits, dt_s=ev.dt_s))
         evals[done.name] = (done.acc, done.params)
         seconds[done.name] = time.perf_counter() - t1

@@ -243,6 +243,15 @@ class PatientModel:
         )
         return z
 
+    def settle_features(self, lfp: np.ndarray) -> None:
+        """Feed one period of clean LFP ``(n, samples)`` to the device's biomarker filters
+        (the truth's and the sensor's) without measuring: the documented warm-up hook. A
+        model whose filters need to settle calls it from ``_reset_state`` for a short
+        unstimulated burn-in, so the first period's biomarker is the untreated level rather
+        than a filter rising from zero (a device senses continuously before an episode)."""
+        self._truth_feature(lfp)
+        self._sensed_feature(lfp)
+
     def info(self) -> dict[str, Any]:
         """What the model reports about itself: biomarker names, unit, band, rates."""
         return {

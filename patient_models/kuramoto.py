@@ -463,8 +463,7 @@ class SpatialKuramoto(PatientModel):
                 # biomarker is settled; the symptom's reference is the mean beta power
                 # there once the filters have settled (0.2 s).
                 tail.append(lfp)
-                self._truth_feature(lfp)
-                self._sensed_feature(lfp)
+                self.settle_features(lfp)
                 beta.append(self._sym_feature(lfp)[:, 0])
         if tail:
             self.lfp_ref_rms = np.sqrt(np.mean(np.concatenate(tail, axis=1) ** 2, axis=1))

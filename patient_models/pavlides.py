@@ -341,8 +341,7 @@ class PavlidesModel(PatientModel):
         for _ in range(int(round(self.reset_burn_in_s / self.dt_s))):
             lfp = self._period(keep) - self._s_bar[:, None]
             self._symptom_bp(lfp)
-            self._truth_feature(lfp)
-            self._sensed_feature(lfp)
+            self.settle_features(lfp)
         self._last_masking = np.zeros(self.n_patients)
         self._last_rate = self._s_bar.copy()
 

@@ -185,8 +185,9 @@ def test_view_says_how_to_open_the_recording_without_a_display(tmp_path, monkeyp
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     out = runner.invoke(app, ["view", str(tmp_path)])
-    assert out.exit_code == 0
-    assert f"rerun {tmp_path / 'episodes.rrd'}" in out.stdout
+    # Nothing can be shown here: a user error that says what to do (issue 17), not exit 0.
+    assert out.exit_code == 2
+    assert "--web" in out.stderr and str(tmp_path / "episodes.rrd") in out.stderr
 
 
 def test_ctrl_c_leaves_a_run_directory_that_report_can_read(tmp_path):

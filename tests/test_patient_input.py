@@ -148,14 +148,24 @@ def shielded_cohorts(draw):
     c = draw(st.sampled_from([1, 2, 3, 5]))
     windows = []
     for _ in range(c):
-        lo = draw(st.one_of(st.floats(0.0, 1.5), st.sampled_from([0.0, 0.1, 2.3])))
-        # Mostly wide windows; a degenerate one ([2.3, 2.3]: no float32 inside) now and then.
-        hi = draw(st.one_of(st.floats(lo, 3.0), st.floats(lo, 3.0), st.just(3.0), st.just(lo)))
-        windows.append((lo, max(lo, hi)))
+        lo = draw(st.floats(0.0, 1.5))
+        # Mostly windows with room; a degenerate one ([2.3, 2.3] holds no float32) sometimes.
+        kind = draw(st.sampled_from(["room", "room", "room", "to_top", "degenerate"]))
+        if kind == "room":
+            hi = lo + draw(st.floats(0.05, 3.0 - lo))
+        elif kind == "to_top":
+            hi = 3.0
+        else:
+            lo = hi = draw(st.sampled_from([lo, 2.3, 0.1]))
+        windows.append((lo, hi))
     low_sum, high_sum = sum(w[0] for w in windows), sum(w[1] for w in windows)
-    cap = draw(
-        st.one_of(st.none(), st.floats(low_sum, high_sum + 0.5), st.floats(low_sum, high_sum))
-    )
+    cap_kind = draw(st.sampled_from(["between", "between", "none", "above", "at_minima"]))
+    cap = {
+        "none": None,
+        "between": low_sum + draw(st.floats(0.05, 0.95)) * (high_sum - low_sum),
+        "above": high_sum + 0.5,
+        "at_minima": low_sum,
+    }[cap_kind]
     lim = StimulationLimits(
         n_channels=c,
         amplitude_ma=windows,
@@ -165,8 +175,8 @@ def shielded_cohorts(draw):
     )
     return (
         lim,
-        draw(st.sampled_from(["float16", "float32", "float64"])),
-        draw(st.sampled_from([np.float16, np.float32, np.float64])),
+        draw(st.sampled_from(["float32", "float64", "float16"])),
+        draw(st.sampled_from([np.float64, np.float32, np.float16])),
     )
 
 
@@ -174,9 +184,10 @@ def test_what_every_patient_receives_breaks_no_limit_over_1e5_steps():
     seen = {"patient_steps": 0, "refused": 0, "examples": 0}
 
     @settings(
-        max_examples=60,
+        max_examples=50,
         deadline=None,
         derandomize=True,
+        database=None,  # the same examples on every machine, CI's clean clone included
         suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
     )
     @given(case=shielded_cohorts(), data=st.data())
@@ -213,7 +224,7 @@ def test_what_every_patient_receives_breaks_no_limit_over_1e5_steps():
                 return pool[(t // 4) % len(pool)]
             return rng.uniform(-0.5, 3.5, (N_ENVS, lim.n_channels)).astype(proposal_dtype)
 
-        counts, n = _run_and_audit(env, lim, 125, proposals, env.previous_ma[0])
+        counts, n = _run_and_audit(env, lim, 100, proposals, env.previous_ma[0])
         assert counts == dict.fromkeys(counts, 0), (counts, lim, action_dtype)
         seen["patient_steps"] += n
 

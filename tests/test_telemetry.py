@@ -192,10 +192,134 @@ def test_finished_rrd_passes_rerun_verify_and_has_entities_per_controller(tmp_pa
         if not chunk.is_static:
             rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
     for c in ("cdbs", "ppo_lag"):
-        for kind in ("biomarker", "stimulation", "cost", "shield"):
+        for kind in ("biomarker", "stimulation", "cost", "shield/distance", "shield/intervened"):
             assert rows[f"/{c}/{kind}/patient_1"] == 80, (c, kind)
+        assert f"/{c}/shield/patient_1" not in rows  # distance and flag: separate entities
     assert rows["/ppo_lag/lambda/patient_1"] == 80 and "/cdbs/lambda/patient_1" not in rows
     assert rows["/training/lambda"] == 1
+
+
+def _step_message(patient: int, episode: int, i: int) -> dict:
+    """A /step message as RunRecorder hands it to RerunView: period ``i`` (0-based)."""
+    return {
+        "controller": "cdbs",
+        "patient": patient,
+        "episode": episode,
+        "step": i,
+        "t_s": 0.02 * (i + 1),
+        "measured": 1.0,
+        "estimate": 1.0,
+        "biomarker_true": 1.0,
+        "proposed_ma": [2.0],
+        "applied_ma": [1.5],
+        "costs": {"energy": 0.1},
+        "intervened": i % 3 == 0,
+        "distance_ma": 0.5 if i % 3 == 0 else 0.0,
+        "fallback": None,
+        "lambdas": None,
+    }
+
+
+def _series(rrd: Path, entity: str) -> tuple[np.ndarray, list[list[float]], int]:
+    """An entity's time column (s), its rows of scalars in time order, and its chunk count."""
+    from rerun.chunk import RrdReader
+
+    t: list[float] = []
+    rows: list[list[float]] = []
+    chunks = 0
+    for ch in RrdReader(str(rrd)).stream():
+        if ch.entity_path != entity or ch.is_static:
+            continue
+        chunks += 1
+        rb = ch.to_record_batch()
+        t += [d.total_seconds() for d in rb.column("time").to_pylist()]
+        rows += [
+            [np.nan if v is None else v for v in r]
+            for r in rb.column("Scalars:scalars").to_pylist()
+        ]
+    order = np.argsort(t, kind="stable")
+    return np.asarray(t)[order], [rows[i] for i in order], chunks
+
+
+def _static_names(rrd: Path, entity: str) -> list[str]:
+    from rerun.chunk import RrdReader
+
+    for ch in RrdReader(str(rrd)).stream():
+        if ch.entity_path == entity and ch.is_static:
+            return ch.to_record_batch().column("SeriesLines:names").to_pylist()[0]
+    raise AssertionError(f"{entity}: no SeriesLines")
+
+
+def test_rrd_holds_the_lfp_in_columns_and_the_shield_flag_on_its_own_entity(tmp_path):
+    from rerun.chunk import RrdReader
+
+    from neuromod.telemetry.rerun_view import RerunView
+
+    rate, spp, periods = 500.0, 10, 150  # the linear model's LFP rate: 3 s an episode
+    rng = np.random.default_rng(0)
+    lfp = rng.standard_normal((2, 2, periods * spp))  # (episode, patient, sample)
+    lfp[0, 0, 17] = np.nan  # a dropout stays a gap
+    rrd = tmp_path / "episodes.rrd"
+    view = RerunView(rrd)
+    for ep in range(2):
+        for i in range(periods):
+            for p in range(2):
+                view.add_step(_step_message(p, ep, i))
+            # patient 0: one period at a time, as the loop senses it
+            view.add_lfp("cdbs", 0, ep, i * 0.02, lfp[ep, 0, i * spp : (i + 1) * spp], rate)
+            if i == periods // 2:
+                view.flush()
+        view.add_lfp("cdbs", 1, ep, 0.0, lfp[ep, 1], rate)  # patient 1: a whole episode at once
+    view.add_lfp("ppo_lag", 0, 0, 0.0, np.ones((5, 2)), rate)  # two channels
+    with pytest.raises(ValueError, match="rate_hz"):
+        view.add_lfp("cdbs", 0, 1, 0.0, np.ones(3), 0.0)
+    with pytest.raises(ValueError, match="channels"):
+        view.add_lfp("cdbs", 0, 1, 0.0, np.ones((3, 2)), rate)
+    view.close()
+
+    n = 2 * periods * spp
+    for p in range(2):
+        t, rows, chunks = _series(rrd, f"/cdbs/lfp/patient_{p}")
+        assert len(rows) == n and all(len(r) == 1 for r in rows)  # every sample, one per row
+        np.testing.assert_array_equal(np.ravel(rows), np.concatenate(lfp[:, p]))
+        # one sample every 2 ms, episode 1 right after episode 0 (end to end, as the steps)
+        np.testing.assert_allclose(t, np.arange(n) / rate, atol=1e-6)
+        assert chunks <= 4, chunks  # sent as columns: a chunk per flush, not one per sample
+        assert _static_names(rrd, f"/cdbs/lfp/patient_{p}") == ["lfp"]
+    _, rows, _ = _series(rrd, "/ppo_lag/lfp/patient_0")
+    assert rows == [[1.0, 1.0]] * 5
+    assert _static_names(rrd, "/ppo_lag/lfp/patient_0") == ["lfp[0]", "lfp[1]"]
+
+    # The shield: the distance (mA) and the intervention flag are entities of their own.
+    t_d, dist, _ = _series(rrd, "/cdbs/shield/distance/patient_0")
+    t_i, flag, _ = _series(rrd, "/cdbs/shield/intervened/patient_0")
+    expected = [0.5 if i % 3 == 0 else 0.0 for i in range(periods)] * 2
+    assert dist == [[d] for d in expected]
+    assert flag == [[float(d > 0)] for d in expected]
+    np.testing.assert_array_equal(t_d, t_i)
+    # The runner's t_s is a period's end (0.02 .. 3.0 s): episode 1 starts at 3 s, no gap, in
+    # step with the LFP (sample periods * spp is at 3 s too).
+    np.testing.assert_allclose(t_d, 0.02 * (np.arange(2 * periods) + 1), atol=1e-6)
+    assert _static_names(rrd, "/cdbs/shield/distance/patient_0") == ["distance_ma"]
+    assert _static_names(rrd, "/cdbs/shield/intervened/patient_0") == ["intervened"]
+    entities = {ch.entity_path for ch in RrdReader(str(rrd)).stream()}
+    assert "/cdbs/shield/patient_0" not in entities
+
+    # ... and the layout plots them on separate axes, with an LFP view.
+    reader = RrdReader(str(rrd))
+    layouts = []
+    for bp in reader.blueprints():
+        origins = set()
+        for ch in reader.stream(store=bp):
+            rb = ch.to_record_batch()
+            if "ViewBlueprint:space_origin" in rb.schema.names:
+                origins.update(
+                    o for r in rb.column("ViewBlueprint:space_origin").to_pylist() for o in r or []
+                )
+        layouts.append(origins)
+    assert all("/cdbs/shield" not in o for o in layouts)
+    wanted = {"/cdbs/shield/distance", "/cdbs/shield/intervened", "/cdbs/lfp", "/ppo_lag/lfp"}
+    assert any(wanted <= o for o in layouts), layouts
 
 
 def test_a_closed_recorder_refuses_further_steps(tmp_path):

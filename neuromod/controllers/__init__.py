@@ -63,6 +63,61 @@ def load_learned(checkpoint: str | Path, *, name: str | None = None) -> Controll
     return ctrl
 
 
+ENTRY_POINT_GROUP = "neuromod.controllers"
+"""Python entry points of this group name outside controllers (``name = "pkg.mod:Class"``)."""
+
+
+def is_plugin(name: str) -> bool:
+    """Whether ``name`` is not a built-in controller (an import path or an entry point)."""
+    return name not in CONTROLLER_NAMES
+
+
+def resolve_controller(spec: str) -> tuple[Any, dict[str, Any]]:
+    """``(factory, origin)`` for an outside controller: an import path
+    ``"package.module:Class"`` or an entry point of :data:`ENTRY_POINT_GROUP`. The factory
+    is called as ``factory(limits=..., dt_s=..., **params)`` and must return an object with
+    ``reset(n_envs)`` and ``act(obs) -> (n, C)`` (:class:`Controller`)."""
+    from patient_models import _plugins
+
+    if not _plugins.is_import_path(spec) and spec not in _plugins.entry_points(ENTRY_POINT_GROUP):
+        raise _plugins.PluginError(
+            f"{spec!r} is not a controller (allowed: {', '.join(CONTROLLER_NAMES)}, an entry "
+            f"point of group {ENTRY_POINT_GROUP}, or an import path 'package.module:Class')"
+        )
+    factory, origin = _plugins.load(spec, ENTRY_POINT_GROUP, "controller")
+    if not callable(factory):
+        raise _plugins.PluginError(
+            f"{spec!r}: {origin['qualname']} is not a controller class or factory"
+        )
+    return factory, origin
+
+
+def _build_plugin(spec: str, params: Any, limits: StimulationLimits, dt_s: float) -> Controller:
+    from patient_models._plugins import PluginError
+
+    factory, _ = resolve_controller(spec)
+    try:
+        ctrl = factory(limits=limits, dt_s=dt_s, **dict(params or {}))
+    except TypeError as e:
+        raise PluginError(
+            f"{spec!r}: building it as {factory.__qualname__}(limits=..., dt_s=..., **params) "
+            f"failed: {e}"
+        ) from None
+    missing = [m for m in ("reset", "act") if not callable(getattr(ctrl, m, None))]
+    if missing:
+        raise PluginError(
+            f"{spec!r}: {type(ctrl).__qualname__} does not meet the protocol: no "
+            f"{' and no '.join(m + '()' for m in missing)} (allowed: reset(n_envs) and "
+            "act(obs) -> amplitudes (n, C) in mA)"
+        )
+    if not isinstance(getattr(ctrl, "name", None), str):
+        try:
+            ctrl.name = spec
+        except AttributeError:
+            pass
+    return ctrl
+
+
 def make_controller(
     name: str,
     params: Any = None,
@@ -72,21 +127,27 @@ def make_controller(
     checkpoint: str | Path | None = None,
 ) -> Controller:
     """Build controller ``name``: a baseline with ``params`` (a dict or its parameter model,
-    None for the defaults), or ``"learned"`` from ``checkpoint``."""
+    None for the defaults), ``"learned"`` from ``checkpoint``, or an outside controller
+    (:func:`resolve_controller`) with ``params`` as keyword arguments."""
     if name == LEARNED:
         if checkpoint is None:
             raise ValueError("the learned controller needs a checkpoint")
         return load_learned(checkpoint)
+    if is_plugin(name):
+        return _build_plugin(name, params, limits, dt_s)
     return make_baseline(name, params, limits=limits, dt_s=dt_s)
 
 
 __all__ = [
     "BASELINES",
     "CONTROLLER_NAMES",
+    "ENTRY_POINT_GROUP",
     "LEARNED",
     "PARAMS",
     "Controller",
     "LearnerMissingError",
+    "is_plugin",
     "load_learned",
     "make_controller",
+    "resolve_controller",
 ]

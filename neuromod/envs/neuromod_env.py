@@ -29,6 +29,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 import patient_models
+from neuromod.envs.registration import GENERIC_ID, NEUROMOD_TASKS
 from neuromod.loop import COST_NAMES, OBS_BOUND, PatientLoop, Scoring
 from safety import Shield, ShieldWrapper, StimulationLimits, VectorShieldWrapper
 
@@ -82,7 +83,7 @@ class NeuromodEnv(gym.Env):
         limits: StimulationLimits | dict | None = None,
         dt_s: float | None = None,
         episode_s: float = 10.0,
-        scoring: Scoring | None = None,
+        scoring: Scoring | dict | None = None,
         calibration_s: float = 40.0,
         model_overrides: dict | None = None,
         action_dtype: str = "float64",
@@ -96,7 +97,7 @@ class NeuromodEnv(gym.Env):
             sensor=_sensor(sensor),
             limits=_limits(limits),
             dt_s=dt_s,
-            scoring=scoring,
+            scoring=Scoring(**scoring) if isinstance(scoring, dict) else scoring,
             calibration_s=calibration_s,
             model_overrides=model_overrides,
         )
@@ -148,7 +149,7 @@ class NeuromodVectorEnv(VectorEnv):
         limits: StimulationLimits | dict | None = None,
         dt_s: float | None = None,
         episode_s: float = 10.0,
-        scoring: Scoring | None = None,
+        scoring: Scoring | dict | None = None,
         calibration_s: float = 40.0,
         model_overrides: dict | None = None,
         action_dtype: str = "float64",
@@ -162,7 +163,7 @@ class NeuromodVectorEnv(VectorEnv):
             sensor=_sensor(sensor),
             limits=_limits(limits),
             dt_s=dt_s,
-            scoring=scoring,
+            scoring=Scoring(**scoring) if isinstance(scoring, dict) else scoring,
             calibration_s=calibration_s,
             model_overrides=model_overrides,
         )
@@ -207,14 +208,10 @@ class NeuromodVectorEnv(VectorEnv):
 
 # ---- the registered tasks ----------------------------------------------------------------
 TASKS: dict[str, dict[str, Any]] = {
-    "neuromod/ParkinsonBeta-v0": {"model": "pavlides"},
-    "neuromod/KuramotoSync-v0": {"model": "kuramoto"},
-    "neuromod/EpilepsyRNS-v0": {
-        "model": "epileptor",
-        "scoring": Scoring(energy_weight=0.05, over_suppression_floor=0.0),
-    },
-    "neuromod/LinearBiomarker-v0": {"model": "linear"},
+    env_id: {k: Scoring(**v) if k == "scoring" else v for k, v in kw.items()}
+    for env_id, kw in NEUROMOD_TASKS.items()
 }
+"""Each id's keyword arguments (``neuromod.envs.registration.NEUROMOD_TASKS``, scoring built)."""
 
 
 def _shield_for(loop: PatientLoop) -> Shield:
@@ -243,14 +240,25 @@ def make_neuromod_vec(
     return env
 
 
+def make_patient(model: str | None = None, **kwargs: Any) -> gym.Env:
+    """Entry point of ``neuromod/Patient-v0``: any patient model, named by ``model=``."""
+    if not model:
+        raise ValueError(
+            f"{GENERIC_ID} needs model= (a built-in name, an entry point of group "
+            "neuromod.patient_models, or an import path 'package.module:Class')"
+        )
+    return make_neuromod(model=model, **kwargs)
+
+
+def make_patient_vec(num_envs: int = 8, model: str | None = None, **kwargs: Any) -> VectorEnv:
+    """Vector entry point of ``neuromod/Patient-v0``."""
+    if not model:
+        make_patient(None)
+    return make_neuromod_vec(num_envs=num_envs, model=model, **kwargs)
+
+
 def register_neuromod() -> None:
     """Register the neuromodulation task ids (idempotent)."""
-    for env_id, kw in TASKS.items():
-        if env_id not in gym.registry:
-            gym.register(
-                id=env_id,
-                entry_point="neuromod.envs.neuromod_env:make_neuromod",
-                vector_entry_point="neuromod.envs.neuromod_env:make_neuromod_vec",
-                kwargs=dict(kw),
-                disable_env_checker=True,
-            )
+    from neuromod.envs.registration import register_envs
+
+    register_envs()

@@ -183,6 +183,7 @@ def context(ev: RunEvidence, images: dict[str, str], when: str) -> dict[str, Any
     return {
         "ev": ev,
         "title": f"Safety report: {ev.scenario or ev.run_dir.name}",
+        "patient_model": _model_line((ev.summary or {}).get("patient_model")),
         "generated_at": when,
         "seed": fmt(ev.seed) if ev.seed is not None else "-",
         "version": ev.neuromod_version or "-",
@@ -247,3 +248,19 @@ def write_reports(ev: RunEvidence, out_dir: Path | None = None) -> tuple[Path, P
     md_path = out_dir / "report.md"
     md_path.write_text(md)
     return html_path, md_path
+
+
+def _model_line(origin: Any) -> str | None:
+    """The patient model a run used, as the report names it: name, class and module,
+    distribution and version (summary.json's ``patient_model``)."""
+    if not isinstance(origin, dict) or not origin.get("name"):
+        return None
+    out = str(origin["name"])
+    where = ".".join(str(x) for x in (origin.get("module"), origin.get("qualname")) if x)
+    if where:
+        out += f" ({where}"
+        dist, ver = origin.get("distribution"), origin.get("version")
+        if dist or ver:
+            out += f", {dist or '?'} {ver or ''}".rstrip()
+        out += f"; {origin['via']})" if origin.get("via") else ")"
+    return out

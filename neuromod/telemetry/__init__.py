@@ -27,6 +27,7 @@ from neuromod.telemetry.mcap_log import (
     McapLog,
     is_complete,
     read_mcap,
+    read_mcap_metadata,
     read_steps,
     to_plain,
 )
@@ -43,6 +44,7 @@ __all__ = [
     "RunRecorder",
     "is_complete",
     "read_mcap",
+    "read_mcap_metadata",
     "read_steps",
 ]
 
@@ -56,6 +58,7 @@ class RunRecorder:
         rerun: bool = True,
         live: bool = False,
         flush_interval_s: float = 0.5,
+        metadata: dict[str, str] | None = None,
     ) -> None:
         if not flush_interval_s > 0:
             raise ValueError(f"flush_interval_s: {flush_interval_s!r} is not > 0")
@@ -65,7 +68,7 @@ class RunRecorder:
         self.rrd_path = self.run_dir / RRD_NAME if rerun else None
         self.flush_interval_s = float(flush_interval_s)
         self._lock = threading.Lock()
-        self._mcap = McapLog(self.mcap_path)
+        self._mcap = McapLog(self.mcap_path, metadata=metadata)
         self._rerun = None
         if rerun or live:
             from neuromod.telemetry.rerun_view import RerunView
@@ -137,6 +140,24 @@ class RunRecorder:
             if self._rerun is not None:
                 self._rerun.add_step(m)
             self._dirty = True
+
+    def log_lfp(
+        self,
+        controller: str,
+        patient: int,
+        episode: int,
+        t_s: float,
+        samples: Any,
+        rate_hz: float,
+    ) -> None:
+        """Record a stretch of the sensed LFP (what the device's front end recorded) in the
+        Rerun view, sent in columns; ``t_s`` is the first sample's time in the episode. The
+        MCAP log keeps the per-period values; without a Rerun view this does nothing."""
+        with self._lock:
+            self._check_open()
+            if self._rerun is not None:
+                self._rerun.add_lfp(controller, patient, episode, t_s, samples, rate_hz)
+                self._dirty = True
 
     def log_episode(self, controller: str, patient: int, episode: int, summary: dict) -> None:
         """Record the summary of one finished episode."""

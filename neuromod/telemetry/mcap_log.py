@@ -182,7 +182,7 @@ def to_plain(value: Any) -> Any:
 class McapLog:
     """Writes the three telemetry channels to one MCAP file; not thread-safe on its own."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None) -> None:
         self.path = Path(path)
         self._file = open(self.path, "wb")  # closed in close()
         self._writer = Writer(
@@ -192,6 +192,8 @@ class McapLog:
         from neuromod import __version__
 
         self._writer.add_metadata("neuromod", {"format": FORMAT, "neuromod_version": __version__})
+        if metadata:  # the run's own record (the runner: the patient model actually used)
+            self._writer.add_metadata("run", {str(k): str(v) for k, v in metadata.items()})
         self._channels: dict[str, int] = {}
         for topic, schema in SCHEMAS.items():
             sid = self._writer.register_schema(
@@ -257,6 +259,20 @@ def is_complete(path: str | Path) -> bool:
         head = f.read(len(_MCAP_MAGIC))
         f.seek(size - len(_MCAP_MAGIC))
         return head == _MCAP_MAGIC and f.read() == _MCAP_MAGIC
+
+
+def read_mcap_metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    """The file's metadata records by name: ``neuromod`` (format and version) and ``run``
+    (the runner's: scenario, env id and the patient model actually used). A killed file
+    gives what was read before its cut."""
+    out: dict[str, dict[str, str]] = {}
+    with open(path, "rb") as raw:
+        try:
+            for m in NonSeekingReader(_StrictStream(raw)).iter_metadata():
+                out[m.name] = dict(m.metadata)
+        except (EndOfFile, InvalidMagic, struct.error):
+            pass
+    return out
 
 
 def read_mcap(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[tuple[str, dict]]:
