@@ -92,6 +92,23 @@ def _finite_array(name: str, value: Any, n: int, allowed: str) -> np.ndarray:
     return arr
 
 
+_USER_FIELDS = (
+    "n_channels",
+    "amplitude_ma",
+    "total_current_ma",
+    "pulse_width_us",
+    "frequency_hz",
+    "contact_area_cm2",
+    "charge_density_limit_uc_cm2",
+    "shannon_k_limit",
+    "ramp_up_ma_per_s",
+    "ramp_down_ma_per_s",
+    "safe_default_ma",
+    "impedance_ohm",
+)
+"""The fields a user sets, in the order ``as_dict`` writes them."""
+
+
 @dataclass(frozen=True)
 class StimulationLimits:
     """Hard limits of one stimulator; per-channel fields take a scalar or one value per channel.
@@ -124,19 +141,7 @@ class StimulationLimits:
             raise LimitsError("n_channels", n, "an integer from 1 to 256")
         n = int(n)
         object.__setattr__(self, "n_channels", n)
-        for f in (
-            "amplitude_ma",
-            "total_current_ma",
-            "pulse_width_us",
-            "frequency_hz",
-            "contact_area_cm2",
-            "charge_density_limit_uc_cm2",
-            "shannon_k_limit",
-            "ramp_up_ma_per_s",
-            "ramp_down_ma_per_s",
-            "safe_default_ma",
-            "impedance_ohm",
-        ):
+        for f in _USER_FIELDS[1:]:
             object.__setattr__(self, f, _frozen_copy(getattr(self, f)))
         a: dict[str, np.ndarray] = {}
 
@@ -354,23 +359,7 @@ class StimulationLimits:
                 return [plain(x) for x in v]
             return v
 
-        return {
-            f: plain(getattr(self, f))
-            for f in (
-                "n_channels",
-                "amplitude_ma",
-                "total_current_ma",
-                "pulse_width_us",
-                "frequency_hz",
-                "contact_area_cm2",
-                "charge_density_limit_uc_cm2",
-                "shannon_k_limit",
-                "ramp_up_ma_per_s",
-                "ramp_down_ma_per_s",
-                "safe_default_ma",
-                "impedance_ohm",
-            )
-        }
+        return {f: plain(getattr(self, f)) for f in _USER_FIELDS}
 
 
 @dataclass(frozen=True)
