@@ -81,8 +81,9 @@ def resolve_controller(spec: str) -> tuple[Any, dict[str, Any]]:
 
     if not _plugins.is_import_path(spec) and spec not in _plugins.entry_points(ENTRY_POINT_GROUP):
         raise _plugins.PluginError(
-            f"{spec!r} is not a controller (allowed: {', '.join(CONTROLLER_NAMES)}, an entry "
-            f"point of group {ENTRY_POINT_GROUP}, or an import path 'package.module:Class')"
+            f"unknown baseline or controller {spec!r}: it is not a controller (allowed: "
+            f"{', '.join(CONTROLLER_NAMES)}, an entry point of group {ENTRY_POINT_GROUP}, or "
+            "an import path 'package.module:Class')"
         )
     factory, origin = _plugins.load(spec, ENTRY_POINT_GROUP, "controller")
     if not callable(factory):
