@@ -27,7 +27,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from neuromod.controllers.baselines import (
     CdbsParams,
@@ -104,6 +112,33 @@ class Patients(_Strict):
         except patient_models.PluginError as e:
             raise ValueError(str(e)) from None
         return v
+
+    fitted: str | None = None
+    """A fit file ``neuromod fit`` writes (path from the working directory): its fitted
+    parameters become ``overrides``, explicit ``overrides`` winning (docs/fit.md)."""
+
+    @field_validator("fitted")
+    @classmethod
+    def _fitted(cls, v: str | None, info: ValidationInfo) -> str | None:
+        if v is not None:
+            from neuromod.fit import load_fitted
+
+            model, _ = load_fitted(v)  # a one-line ValueError if it is not a fit file
+            if "model" in info.data and model != info.data["model"]:
+                raise ValueError(
+                    f"{v}: a fit of model {model!r}, not {info.data['model']!r} "
+                    f"(allowed: patients.model = {model!r})"
+                )
+        return v
+
+    @model_validator(mode="after")
+    def _fitted_overrides(self) -> Patients:
+        if self.fitted is not None:
+            from neuromod.fit import load_fitted
+
+            merged = {**load_fitted(self.fitted)[1], **self.overrides}
+            object.__setattr__(self, "overrides", merged)
+        return self
 
 
 class Sensor(_Strict):

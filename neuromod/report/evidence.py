@@ -440,6 +440,14 @@ def load_run(run_dir: str | Path) -> RunEvidence:
     else:
         summary_ok = summary
     complete = bool(summary_ok.get("complete", False))
+    if summary_ok.get("outcome_observed") is False:  # a replay of a recording
+        notes.append(
+            str(
+                summary_ok.get("outcome_note")
+                or "The outcome under stimulation is NOT observed: a recording does not "
+                "respond to the commands."
+            )
+        )
     if summary is not None and not complete:
         notes.append(
             'summary.json says "complete": false: the run stopped early, so these numbers '
