@@ -182,8 +182,9 @@ def context(ev: RunEvidence, images: dict[str, str], when: str) -> dict[str, Any
         )
     return {
         "ev": ev,
-        "title": f"Safety report: {ev.scenario or ev.run_dir.name}",
-        "patient_model": _model_line((ev.summary or {}).get("patient_model")),
+        "title": _title(ev),
+        "patient_model": _model_line((ev.summary or {}).get("patient_model"))
+        or _recording_line((ev.summary or {}).get("recording")),
         "generated_at": when,
         "seed": fmt(ev.seed) if ev.seed is not None else "-",
         "version": ev.neuromod_version or "-",
@@ -264,3 +265,20 @@ def _model_line(origin: Any) -> str | None:
             out += f", {dist or '?'} {ver or ''}".rstrip()
         out += f"; {origin['via']})" if origin.get("via") else ")"
     return out
+
+
+def _title(ev: Any) -> str:
+    """The report's title: a safety report, or a replay's (open loop: nothing observed)."""
+    name = ev.scenario or ev.run_dir.name
+    if (ev.summary or {}).get("outcome_observed") is False:
+        return f"Replay report (open loop, outcome not observed): {name}"
+    return f"Safety report: {name}"
+
+
+def _recording_line(rec: Any) -> str | None:
+    """A replay's input in place of a patient model: the recording, its format and channel."""
+    if not isinstance(rec, dict) or not rec.get("path"):
+        return None
+    parts = [str(rec.get("format") or ""), str(rec.get("replayed_channel") or "")]
+    extra = ", ".join(p for p in parts if p)
+    return f"recording {rec['path']}" + (f" ({extra})" if extra else "")
