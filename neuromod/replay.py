@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import csv
 import datetime as _dt
-import math
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -335,7 +334,7 @@ def replay(
     directory ``out_dir`` (see ``docs/replay.md``). :class:`ReplayError` for a walker
     scenario, a recording without an LFP channel or one too short."""
     from neuromod.controllers import LEARNED, make_controller
-    from neuromod.runner import controller_params, mean_ci95, versions, write_json
+    from neuromod.runner import _clean, controller_params, mean_ci95, versions, write_json
     from safety import Shield
     from safety.audit import count_violations
     from safety.shield import REASONS
@@ -550,7 +549,7 @@ def replay(
             "wall_s": round(time.perf_counter() - t0, 3),
         },
     }
-    write_json(out_dir / SUMMARY_NAME, _plain(summary))
+    write_json(out_dir / SUMMARY_NAME, _clean(summary))
     _write_commands(out_dir / COMMANDS_NAME, t_s, feature, measured, traces)
     (out_dir / MARKDOWN_NAME).write_text(markdown(summary))
     result = ReplayResult(out_dir, summary)
@@ -677,20 +676,6 @@ def _controller_summary(
         "n_patients": 1,
         "params": tr.params,
     }
-
-
-def _plain(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {str(k): _plain(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_plain(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _plain(v.tolist())
-    if isinstance(v, np.generic):
-        v = v.item()
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
 
 
 def _write_commands(
