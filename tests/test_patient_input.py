@@ -146,20 +146,23 @@ WILD = st.one_of(
 @st.composite
 def shielded_cohorts(draw):
     c = draw(st.sampled_from([1, 2, 3, 5]))
+    # At most one degenerate window ([2.3, 2.3] holds no float32), in about 1 example of 6,
+    # so most examples run (a degenerate window under float16/32 is refused up front).
+    degenerate = draw(st.sampled_from([None] * 5 + list(range(c))[:1]))
     windows = []
-    for _ in range(c):
+    for ch in range(c):
         lo = draw(st.floats(0.0, 1.5))
-        # Mostly windows with room; a degenerate one ([2.3, 2.3] holds no float32) sometimes.
-        kind = draw(st.sampled_from(["room", "room", "room", "to_top", "degenerate"]))
-        if kind == "room":
+        if ch == degenerate:
+            lo = hi = draw(st.sampled_from([2.3, 0.1, lo]))
+        elif draw(st.sampled_from(["room", "room", "room", "to_top"])) == "room":
             hi = lo + draw(st.floats(0.05, 3.0 - lo))
-        elif kind == "to_top":
-            hi = 3.0
         else:
-            lo = hi = draw(st.sampled_from([lo, 2.3, 0.1]))
+            hi = 3.0
         windows.append((lo, hi))
     low_sum, high_sum = sum(w[0] for w in windows), sum(w[1] for w in windows)
-    cap_kind = draw(st.sampled_from(["between", "between", "none", "above", "at_minima"]))
+    cap_kind = draw(
+        st.sampled_from(["between", "between", "between", "none", "above", "at_minima"])
+    )
     cap = {
         "none": None,
         "between": low_sum + draw(st.floats(0.05, 0.95)) * (high_sum - low_sum),
@@ -184,7 +187,7 @@ def test_what_every_patient_receives_breaks_no_limit_over_1e5_steps():
     seen = {"patient_steps": 0, "refused": 0, "examples": 0}
 
     @settings(
-        max_examples=50,
+        max_examples=56,
         deadline=None,
         derandomize=True,
         database=None,  # the same examples on every machine, CI's clean clone included
