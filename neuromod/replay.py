@@ -334,7 +334,14 @@ def replay(
     directory ``out_dir`` (see ``docs/replay.md``). :class:`ReplayError` for a walker
     scenario, a recording without an LFP channel or one too short."""
     from neuromod.controllers import LEARNED, make_controller
-    from neuromod.runner import _clean, controller_params, mean_ci95, versions, write_json
+    from neuromod.runner import (
+        _clean,
+        apply_estimator_settings,
+        controller_params,
+        mean_ci95,
+        versions,
+        write_json,
+    )
     from safety import Shield
     from safety.audit import count_violations
     from safety.shield import REASONS
@@ -373,7 +380,7 @@ def replay(
     delivered = _delivered_per_period(rec, spp, n_periods)
     patient = RecordedPatient(samples, rec.sfreq, band, dt_s=dt, n_channels=limits.n_channels)
     loop = ReplayLoop(patient, limits=limits, calibration_s=calib_s, delivered_ma=delivered)
-    _apply_estimator_settings(loop, s)
+    apply_estimator_settings(loop, s)
     patient.start_period = n_cal
     steps = n_periods - n_cal - 1  # the reset consumes the first replayed period
 
@@ -583,21 +590,6 @@ def _steady_gain(loop: PatientLoop) -> float | None:
     if not abs(den) > 1e-12:
         return None
     return float(np.sum(b)) / den / float(loop.level_off[0])
-
-
-def _apply_estimator_settings(loop: PatientLoop, s: Any) -> None:
-    """The scenario's innovation gate, as the runner applies it."""
-    from neuromod.estimation import Estimator
-
-    e = s.estimator
-    loop.estimator = Estimator(
-        loop.arx,
-        loop.oscillator,
-        gate_p=e.gate_p,
-        max_rejections=e.max_rejections,
-        initial_level=loop.level_off,
-        initial_var=loop.level_off_var,
-    )
 
 
 def _open_recorder(s: Any, out_dir: Path, rec: Any) -> Any:

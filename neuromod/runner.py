@@ -211,7 +211,15 @@ def _apply_estimator(env: Any, s: Scenario) -> None:
     default = Estimator.__init__.__kwdefaults__
     if e.gate_p == default["gate_p"] and e.max_rejections == default["max_rejections"]:
         return
-    loop = env.unwrapped.loop
+    apply_estimator_settings(env.unwrapped.loop, s)
+
+
+def apply_estimator_settings(loop: Any, s: Scenario) -> None:
+    """Give a patient loop the scenario's estimator (its innovation gate), started at the
+    loop's calibrated off level."""
+    from neuromod.estimation import Estimator
+
+    e = s.estimator
     loop.estimator = Estimator(
         loop.arx,
         loop.oscillator,
