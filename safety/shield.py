@@ -33,6 +33,7 @@ and the reason is recorded.
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 import threading
@@ -124,7 +125,8 @@ class Interventions:
     """What the shield did in one call, for every env (row). Arrays, shape (n_envs, ...).
 
     The arrays are read-only: they are the record, not the caller's command (``project``
-    returns its own copy of ``applied``).
+    returns its own copy of ``applied``); what is derived from them (``distance``,
+    ``reason_flags``) is computed once, the wrappers reading it several times a step.
     """
 
     proposed: np.ndarray
@@ -152,7 +154,7 @@ class Interventions:
             if isinstance(arr, np.ndarray):
                 arr.setflags(write=False)
 
-    @property
+    @functools.cached_property
     def distance(self) -> np.ndarray:
         """(n,): Euclidean distance between proposal and applied command, mA (inf if the
         proposal is not finite); computed without overflow, so it grows with the proposal."""
@@ -164,7 +166,7 @@ class Interventions:
         fallback or an absolute limit overriding a ramp)."""
         return (self.fallback != 0) | (self.override != 0) | (self.distance > TOLERANCE_MA)
 
-    @property
+    @functools.cached_property
     def reason_flags(self) -> np.ndarray:
         """(n, len(REASONS)) bool: every reason (:data:`REASONS`) that applies to each env."""
         fb = np.asarray(self.fallback)
