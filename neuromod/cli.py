@@ -1064,8 +1064,9 @@ def export_cmd(
     ] = False,
 ) -> None:
     """Export the run's logged evaluation episodes (episodes.mcap) as iEEG-BIDS or NWB: the
-    per-period biomarker (measured, estimated, true), the proposed and applied amplitudes
-    and the shield's interventions (docs/data.md). The raw LFP is not logged, so not exported."""
+    sensed LFP (where logged, the default), the per-period biomarker (measured, estimated,
+    true), the proposed and applied amplitudes and the shield's interventions
+    (docs/data.md)."""
     from neuromod.data import (
         FORMATS,
         EpisodesError,

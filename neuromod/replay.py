@@ -125,7 +125,9 @@ class RecordedPatient(PatientModel):
         *,
         dt_s: float,
         n_channels: int = 1,
+        lfp_unit: str = "uV",
     ) -> None:
+        self.lfp_unit = str(lfp_unit)  # the recording's, as replayed (volts become uV)
         self._samples = np.asarray(samples, dtype=float).reshape(-1)
         self._band = np.asarray(band_hz, dtype=float).reshape(2)
         self.start_period = 0
@@ -378,7 +380,14 @@ def replay(
     band = (peak - HALF_WIDTH_HZ, peak + HALF_WIDTH_HZ)
 
     delivered = _delivered_per_period(rec, spp, n_periods)
-    patient = RecordedPatient(samples, rec.sfreq, band, dt_s=dt, n_channels=limits.n_channels)
+    patient = RecordedPatient(
+        samples,
+        rec.sfreq,
+        band,
+        dt_s=dt,
+        n_channels=limits.n_channels,
+        lfp_unit="uV" if unit == "V" else unit,
+    )
     loop = ReplayLoop(patient, limits=limits, calibration_s=calib_s, delivered_ma=delivered)
     apply_estimator_settings(loop, s)
     patient.start_period = n_cal
@@ -462,7 +471,9 @@ def replay(
                     fallback=_fallback(int(iv.fallback[0])),
                     reasons=why,
                 )
-                recorder.log_lfp(name, 0, 0, t * dt, patient.lfp[0], patient.lfp_rate_hz)
+                recorder.log_lfp(
+                    name, 0, 0, t * dt, patient.lfp[0], patient.lfp_rate_hz, patient.lfp_unit
+                )
                 prev = applied
             tr.violations = count_violations(limits, dt, prevs, tr.applied)
             tr.params = ctrl.params() if hasattr(ctrl, "params") else {}

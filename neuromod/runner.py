@@ -435,8 +435,12 @@ class NeuromodEvaluator:
                 acc.costs += np.asarray(info["cost"], float)
                 acc.reward += np.asarray(reward, float)
                 acc.amplitude += applied.sum(axis=1)
+                # This period's LFP: on the last step the env has reset the patients already.
+                last = bool(truncated[0])
+                sensed = info["final_lfp"] if last else self.loop.patients.lfp
                 if offline is not None:
-                    lfp.append(np.asarray(self.loop.patients.truth.lfp, float).copy())
+                    clean = info["final_truth_lfp"] if last else self.loop.patients.truth.lfp
+                    lfp.append(np.asarray(clean, float).copy())
                 iv = np.asarray(sh["intervened"], bool)
                 acc.interventions += iv
                 d = np.asarray(sh["distance_ma"], float)
@@ -477,14 +481,16 @@ class NeuromodEvaluator:
                             if why is None
                             else [r for r, on in zip(INPUT_REASONS, why[p], strict=True) if on],
                         )
-                        self.recorder.log_lfp(
-                            label,
-                            p,
-                            ep,
-                            t * self.dt_s,
-                            self.loop.patients.lfp[p],  # the sensed LFP: the device's input
-                            self.loop.patients.lfp_rate_hz,
-                        )
+                        if s.outputs.log_lfp:
+                            self.recorder.log_lfp(
+                                label,
+                                p,
+                                ep,
+                                t * self.dt_s,
+                                sensed[p],  # the sensed LFP: the device's input
+                                self.loop.patients.lfp_rate_hz,
+                                self.loop.patients.lfp_unit,
+                            )
                 self.progress.advance(key, n)
             if offline is not None and lfp:
                 acc.offline_beta += offline(np.concatenate(lfp, axis=1))

@@ -281,6 +281,10 @@ class Outputs(_Strict):
     """Held-out patients (the first ones) whose every step is logged, per controller."""
     log_episodes: int = Field(1, ge=0, le=10_000)
     """Evaluation episodes (the first ones) whose every step is logged."""
+    log_lfp: bool = True
+    """Log the sensed LFP (the device's input, every sample) of the logged steps too: the
+    ``/lfp`` topic of ``episodes.mcap`` and the Rerun view; ``neuromod export`` then writes
+    it as the recording's LFP channel. Off: the logs hold the per-period biomarker only."""
 
 
 class Walker(_Strict):

@@ -96,6 +96,10 @@ class PatientModel:
     name: ClassVar[str] = ""
     biomarker_names: ClassVar[tuple[str, ...]] = ("biomarker",)
     biomarker_unit: ClassVar[str] = ""
+    lfp_unit: ClassVar[str] = "a.u."
+    """The unit of :attr:`lfp` (``V``, ``mV`` or ``uV`` for a model of a recorded voltage);
+    ``a.u.`` where the LFP is in the model's own units, as for every built-in model. Logs
+    and exports carry it (an export writes a voltage only where this is one)."""
     description: ClassVar[str] = ""
     default_dt_s: ClassVar[float] = 0.02
     default_lfp_rate_hz: ClassVar[float] = 500.0
@@ -261,6 +265,7 @@ class PatientModel:
             "biomarker_unit": self.biomarker_unit,
             "dt_s": self.dt_s,
             "lfp_rate_hz": self.lfp_rate_hz,
+            "lfp_unit": self.lfp_unit,
             "samples_per_period": self.samples_per_period,
             "n_patients": self.n_patients,
             "n_channels": self.n_channels,

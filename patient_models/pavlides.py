@@ -122,6 +122,7 @@ class PavlidesModel(PatientModel):
     name: ClassVar[str] = "pavlides"
     biomarker_names: ClassVar[tuple[str, ...]] = ("beta_power",)
     biomarker_unit: ClassVar[str] = "(spk/s)^2"
+    lfp_unit: ClassVar[str] = "spk/s"  # the LFP proxy is the STN rate minus its mean
     description: ClassVar[str] = (
         "STN-GPe-cortex rate model with delays (Pavlides, Hogan & Bogacz 2015); DBS masks "
         "the STN output; biomarker = band power in a 5 Hz band around the patient's beta peak"

@@ -3,13 +3,14 @@ read back with the same values; user errors are one line and exit 2."""
 
 import csv
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_report import make_run  # a real episodes.mcap through RunRecorder, in ~1 s
+from test_report import LFP_RATE_HZ, make_run  # a real episodes.mcap through RunRecorder
 from typer.testing import CliRunner
 
 from neuromod.cli import app
@@ -29,13 +30,17 @@ pytest.importorskip("pybv", reason="the data extra: pip install 'neuromod[data]'
 
 runner = CliRunner()
 STEPS = 60
+SPP = 10  # LFP samples per 20 ms control period at LFP_RATE_HZ
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
-    """Six controllers x two patients x one episode of 60 steps: dropouts (NaN measured),
-    non-finite proposals (shield fallbacks) and interventions."""
-    return make_run(tmp_path_factory.mktemp("runs") / "synthetic", n_patients=2, steps=STEPS)
+    """Six controllers x two patients x one episode of 60 steps: a sensed LFP in uV,
+    dropouts (NaN measured and LFP), non-finite proposals (shield fallbacks) and
+    interventions."""
+    return make_run(
+        tmp_path_factory.mktemp("runs") / "synthetic", n_patients=2, steps=STEPS, lfp=True
+    )
 
 
 @pytest.fixture(scope="module")
@@ -82,6 +87,12 @@ def test_the_log_holds_what_the_export_needs(episodes):
     assert any(np.isnan(ep.measured).any() for ep in episodes)  # dropouts
     assert any(f == "proposal_not_finite" for ep in episodes for f in ep.fallback)
     assert sum(int(ep.intervened.sum()) for ep in episodes) > 0
+    for ep in episodes:
+        assert ep.lfp.shape == (1, STEPS * SPP) and ep.lfp_rate_hz == LFP_RATE_HZ
+        assert ep.lfp_unit == "uV"
+        # a dropout loses the period's LFP and its measurement together
+        lost = np.isnan(ep.lfp[0]).reshape(STEPS, SPP).all(axis=1)
+        np.testing.assert_array_equal(lost, np.isnan(ep.measured))
 
 
 def test_bids_export_reads_back_with_mne_bids_with_the_same_values(bids_root, episodes):
@@ -91,24 +102,32 @@ def test_bids_export_reads_back_with_mne_bids_with_the_same_values(bids_root, ep
         names = ["biomarker_measured", "biomarker_estimate", "biomarker_true"]
         names += [f"stimulation_amplitude_ch{i}" for i in range(c)]
         names += [f"stimulation_proposed_ch{i}" for i in range(c)]
-        assert raw.ch_names == names and set(raw.get_channel_types()) == {"misc"}
-        assert raw.info["sfreq"] == 50.0 and raw.n_times == ep.n_steps
+        assert raw.ch_names == ["lfp", *names]
+        assert raw.get_channel_types() == ["dbs"] + ["misc"] * len(names)
+        assert raw.info["sfreq"] == LFP_RATE_HZ and raw.n_times == ep.n_steps * SPP
+        # The sensed LFP, every sample (uV as logged, volts to MNE; BrainVision float32).
+        lfp = raw.get_data(picks=["lfp"])[0]
+        np.testing.assert_array_equal(np.isnan(lfp), np.isnan(ep.lfp[0]))
+        np.testing.assert_allclose(lfp * 1e6, ep.lfp[0], rtol=1e-6, atol=1e-6, equal_nan=True)
+        # The per-period channels, each value held over its period's samples.
         want = np.vstack(
             [ep.measured, ep.estimate, ep.biomarker_true, ep.applied_ma.T, ep.proposed_ma.T]
         )
-        got = raw.get_data()
+        got = raw.get_data(picks=names)
+        np.testing.assert_array_equal(got, np.repeat(got[:, ::SPP], SPP, axis=1))
+        got = got[:, ::SPP]
         np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
         # BrainVision float32: the values to float32 precision.
         np.testing.assert_allclose(got, want, rtol=2e-7, atol=1e-7, equal_nan=True)
         steps = np.flatnonzero(ep.intervened)
         assert list(raw.annotations.description) == ["intervention"] * len(steps)
-        np.testing.assert_allclose(raw.annotations.onset, steps / 50.0, atol=1e-9)
+        np.testing.assert_allclose(raw.annotations.onset, steps * 0.02, atol=1e-9)
         np.testing.assert_allclose(raw.annotations.duration, 0.02, atol=1e-9)
         if len(steps):
             events = _tsv(
                 _bids_path(bids_root, *ep.key).update(suffix="events", extension=".tsv").fpath
             )
-            assert [int(r["sample"]) for r in events] == steps.tolist()
+            assert [int(r["sample"]) for r in events] == (steps * SPP).tolist()
             assert [r["fallback"] for r in events] == [ep.fallback[k] or "n/a" for k in steps]
             for r, k in zip(events, steps, strict=True):
                 assert float(r["distance_ma"]) == pytest.approx(ep.distance_ma[k], rel=1e-9)
@@ -116,33 +135,61 @@ def test_bids_export_reads_back_with_mne_bids_with_the_same_values(bids_root, ep
 
 def test_bids_export_says_what_each_channel_is(bids_root):
     channels = _tsv(next(bids_root.rglob("sub-00_task-ppolag_run-0_channels.tsv")))
-    assert {r["type"] for r in channels} == {"MISC"}
+    types = {r["name"]: r["type"] for r in channels}
+    assert types.pop("lfp") == "DBS" and set(types.values()) == {"MISC"}
     units = {r["name"]: r["units"] for r in channels}
+    assert units["lfp"] == "µV"  # a voltage, as logged
     assert units["biomarker_measured"] == "n/a" and units["stimulation_amplitude_ch0"] == "mA"
+    lfp = next(r for r in channels if r["name"] == "lfp")
+    assert "sensed LFP" in lfp["description"] and "a voltage" in lfp["description"]
     measured = next(r for r in channels if r["name"] == "biomarker_measured")
-    assert "Not the raw LFP" in measured["description"]
+    assert "held over its 20 ms" in measured["description"]
     sidecar = json.loads(next(bids_root.rglob("sub-00_task-ppolag_run-0_ieeg.json")).read_text())
     assert sidecar["MiscChannelCount"] == 5 and sidecar["SEEGChannelCount"] == 0
-    assert "'ppo_lag'" in sidecar["TaskDescription"]
+    assert sidecar["SamplingFrequency"] == LFP_RATE_HZ
+    assert "'ppo_lag'" in sidecar["TaskDescription"] and "sensed LFP" in sidecar["TaskDescription"]
+    assert "simulated" in sidecar["Manufacturer"]
     description = json.loads((bids_root / "dataset_description.json").read_text())
     assert description["GeneratedBy"][0]["Name"] == "neuromod"
-    assert "raw LFP is not logged" in (bids_root / "README").read_text()
+    assert "holds the sensed LFP" in (bids_root / "README").read_text()
     tasks = sorted(p.name for p in bids_root.rglob("*_ieeg.vhdr"))
     assert len(tasks) == 12 and "sub-01_task-dualthreshold_run-0_ieeg.vhdr" in tasks
 
 
-def test_the_bids_export_reads_through_read_recording_only_with_the_signal_named(
+def test_the_bids_export_reads_through_read_recording_as_a_recording_with_stimulation(
     bids_root, episodes
 ):
     ep = episodes[-1]
-    vhdr = _bids_path(bids_root, *ep.key).fpath
-    with pytest.raises(RecordingError, match="no LFP channel .*biomarker_measured \\(MISC\\)"):
-        read_recording(vhdr)  # honest: no channel is an LFP
-    rec = read_recording(vhdr, lfp_channels=["biomarker_true"])
-    assert rec.sfreq == 50.0 and rec.lfp_units == ("n/a",)
-    np.testing.assert_allclose(rec.lfp[0], ep.biomarker_true, rtol=2e-7)
+    rec = read_recording(_bids_path(bids_root, *ep.key).fpath)  # the LFP found by its type
+    assert rec.ch_names == ("lfp",) and rec.lfp_units == ("V",) and rec.sfreq == LFP_RATE_HZ
+    np.testing.assert_allclose(rec.lfp[0] * 1e6, ep.lfp[0], rtol=1e-6, atol=1e-6, equal_nan=True)
     assert rec.stim_names == ("stimulation_amplitude_ch0",)  # by the naming convention
-    np.testing.assert_allclose(rec.stim_ma[0], ep.applied_ma[:, 0], rtol=2e-7, atol=1e-7)
+    np.testing.assert_allclose(
+        rec.stim_ma[0], np.repeat(ep.applied_ma[:, 0], SPP), rtol=2e-7, atol=1e-7
+    )
+
+
+def test_an_export_without_a_logged_lfp_is_at_the_control_rate_and_says_so(tmp_path):
+    run_dir = _two_episode_run(tmp_path / "run")
+    root = export_bids(run_dir, tmp_path / "bids").out
+    bp = mne_bids.BIDSPath(subject="03", task="dualthreshold", run=0, datatype="ieeg", root=root)
+    raw = _read_raw(bp)
+    assert "lfp" not in raw.ch_names and set(raw.get_channel_types()) == {"misc"}
+    assert raw.info["sfreq"] == 50.0 and raw.n_times == 5
+    assert (
+        "no LFP logged"
+        in json.loads(bp.copy().update(suffix="ieeg", extension=".json").fpath.read_text())[
+            "TaskDescription"
+        ]
+    )
+    assert "2 of 2 recordings have no LFP" in (root / "README").read_text()
+    with pytest.raises(RecordingError, match="no LFP channel .*biomarker_measured \\(MISC\\)"):
+        read_recording(bp.fpath)  # honest: no channel is an LFP
+    rec = read_recording(bp.fpath, lfp_channels=["biomarker_true"])
+    assert rec.sfreq == 50.0 and rec.lfp_units == ("n/a",)
+    np.testing.assert_allclose(rec.lfp[0], 0.9, rtol=2e-7)
+    with pynwb.NWBHDF5IO(str(export_nwb(run_dir, tmp_path / "nwb").out), "r") as io:
+        assert "lfp" not in io.read().acquisition
 
 
 def test_nwb_export_reads_back_with_pynwb_with_the_same_values(nwb_path, episodes):
@@ -163,6 +210,11 @@ def test_nwb_export_reads_back_with_pynwb_with_the_same_values(nwb_path, episode
             "applied_ma": applied.data[:],
             "proposed_ma": proposed.data[:],
         }
+        lfp = nwb.acquisition["lfp"]  # a voltage on a (simulated) electrode
+        assert isinstance(lfp, pynwb.ecephys.ElectricalSeries) and lfp.rate == LFP_RATE_HZ
+        assert lfp.conversion == 1e-6 and lfp.electrodes.table["location"][0].startswith("sim")
+        lfp_data = lfp.data[:, 0]
+    assert len(lfp_data) == SPP * sum(ep.n_steps for ep in episodes)
     assert len(table) == len(episodes)
     for (_, row), ep in zip(table.iterrows(), episodes, strict=True):
         assert (row.controller, row.patient, row.episode) == ep.key
@@ -171,6 +223,8 @@ def test_nwb_export_reads_back_with_pynwb_with_the_same_values(nwb_path, episode
         assert round(row.stop_time * 50.0) - j0 == ep.n_steps
         for attr, data in series.items():
             np.testing.assert_array_equal(data[j0 : j0 + ep.n_steps], getattr(ep, attr))  # float64
+        # the LFP on the same timeline, at its rate
+        np.testing.assert_array_equal(lfp_data[j0 * SPP : (j0 + ep.n_steps) * SPP], ep.lfp[0])
         mine = inter[(inter.controller == ep.controller) & (inter.patient == ep.patient)]
         assert mine.step.tolist() == np.flatnonzero(ep.intervened).tolist()
         assert mine.fallback.tolist() == [ep.fallback[k] or "" for k in mine.step]
@@ -315,9 +369,10 @@ def test_without_the_data_extra_the_error_says_how_to_install_it(
 
 
 PY_NM_CONFLICT = (
-    "py-neuromodulation is not in the dev extra: its latest release (0.1.3) imports "
-    "pydantic.fields._FieldInfoInputs, which pydantic 2.14 removed, so it needs pydantic < 2.14 "
-    "(undeclared: it asks for pydantic >= 2.7.3), which neuromod does not pin"
+    "py-neuromodulation is not installed: its release for Python 3.11 (0.1.3) imports "
+    "pydantic.fields._FieldInfoInputs, which pydantic 2.14 removed, so it cannot share the "
+    "dev environment (pydantic 2.14); .ci/run runs this test in an environment of its own "
+    "(pip install 'neuromod[interop]')"
 )
 
 
@@ -328,36 +383,133 @@ def _py_neuromodulation():
     except ImportError as e:
         import pydantic
 
-        pytest.skip(f"{PY_NM_CONFLICT} (here: pydantic {pydantic.VERSION}; {e})")
+        why = f"{PY_NM_CONFLICT} (here: pydantic {pydantic.VERSION}; {e})"
+        if os.environ.get("NEUROMOD_REQUIRE_INTEROP"):  # .ci/run's interop stage: no skipping
+            pytest.fail(why)
+        pytest.skip(why)
     return py_neuromodulation
 
 
-def test_py_neuromodulation_computes_features_on_the_bids_export(bids_root, episodes, tmp_path):
+def test_py_neuromodulation_computes_features_on_the_exported_lfp(bids_root, episodes, tmp_path):
+    """The Charité toolbox's own stream reads the exported LFP at its rate, as a DBS channel,
+    and its Hjorth activity is the variance of each 200 ms window of that LFP."""
     nm = _py_neuromodulation()
-    ep = episodes[0]
+    ep = next(e for e in episodes if e.controller == "cdbs")
     raw = _read_raw(_bids_path(bids_root, *ep.key))
-    picks = ["biomarker_estimate", "biomarker_true"]  # no dropouts (NaN) in these
-    data = raw.get_data(picks=picks)
+    data = raw.get_data(picks=["lfp"])
     settings = nm.NMSettings.get_fast_compute()
     settings.features.disable_all()
     settings.features.raw_hjorth = True
-    settings.preprocessing = []  # 50 Hz: no resampling to 1 kHz, no notch at the line
+    settings.features.fft = True
+    settings.fft_settings.windowlength_ms = 200  # one feature window
+    settings.preprocessing = []  # 500 Hz as exported: no resampling, no notch
     settings.postprocessing.feature_normalization = False
     settings.sampling_rate_features_hz = 10
-    settings.segment_length_features_ms = 200  # 10 samples at the control rate
+    settings.segment_length_features_ms = 200  # 100 samples at 500 Hz
     channels = nm.utils.set_channels(
-        ch_names=picks,
-        ch_types=["misc", "misc"],
+        ch_names=["lfp"],
+        ch_types=raw.get_channel_types(picks=["lfp"]),
         reference=None,
-        used_types=("misc",),
+        used_types=("dbs",),
         target_keywords=None,
     )
     stream = nm.Stream(
         sfreq=raw.info["sfreq"], channels=channels, data=data, settings=settings, verbose=False
     )
     features = stream.run(out_dir=str(tmp_path), save_csv=False, return_df=True)
-    assert len(features) >= 4
-    activity = features["biomarker_true_RawHjorth_Activity"].to_numpy()
-    assert np.all(np.isfinite(activity))
-    # Hjorth activity is the variance of the window that ends at the feature's time.
-    np.testing.assert_allclose(activity[-1], np.var(data[1, -10:]), rtol=1e-5)
+    assert len(features) >= 8
+    activity = features["lfp_RawHjorth_Activity"].to_numpy()
+    ends = np.arange(len(features)) * 50 + 100  # each feature's window ends here (10 Hz)
+    windows = [data[0, e - 100 : e] for e in ends if e <= data.shape[1]]
+    clean = [k for k, w in enumerate(windows) if np.isfinite(w).all()]
+    assert len(clean) >= 3  # windows without a dropout
+    for k in clean:
+        np.testing.assert_allclose(activity[k], np.var(windows[k]), rtol=1e-5)
+    beta = [c for c in features.columns if c.startswith("lfp_fft_") and "beta" in c]
+    assert beta and np.all(np.isfinite(features.loc[clean, beta].to_numpy()))
+
+
+RUNNER_SCENARIO = """name = "lfp_log"
+seed = 5
+[patients]
+model = "linear"
+train = 2
+held_out = 2
+[sensor]
+dropout = 0.1
+[estimator]
+calibration_s = 4.0
+[evaluation]
+episodes = 1
+episode_s = 5.5
+[outputs]
+rerun = false
+report = false
+log_patients = 2
+"""
+
+
+def test_the_runner_logs_the_sensed_lfp_of_every_logged_step_and_export_writes_it(tmp_path):
+    from neuromod.runner import run
+    from neuromod.scenario import loads_scenario
+    from neuromod.telemetry import LFP_TOPIC, STEP_TOPIC, read_mcap
+
+    out = run(loads_scenario(RUNNER_SCENARIO), tmp_path / "run").run_dir
+    msgs = list(read_mcap(out / "episodes.mcap", topics=[STEP_TOPIC, LFP_TOPIC]))
+    steps = [m for t, m in msgs if t == STEP_TOPIC]
+    lfps = [m for t, m in msgs if t == LFP_TOPIC]
+    key = ("controller", "patient", "episode", "step")
+    assert [tuple(m[k] for k in key) for m in lfps] == [tuple(m[k] for k in key) for m in steps]
+    assert {m["unit"] for m in lfps} == {"a.u."}  # the linear model's own units
+    episodes = load_episodes(out)
+    for ep in episodes:
+        spp = round(ep.dt_s * ep.lfp_rate_hz)
+        assert ep.lfp.shape == (1, ep.n_steps * spp)
+        lost = np.isnan(ep.lfp[0]).reshape(ep.n_steps, spp).all(axis=1)
+        np.testing.assert_array_equal(lost, np.isnan(ep.measured))  # a dropout loses both
+    assert any(np.isnan(ep.measured).any() for ep in episodes)
+    root = export_bids(out, tmp_path / "bids").out
+    channels = _tsv(next(root.rglob("sub-00_task-cdbs_run-0_channels.tsv")))
+    lfp = next(r for r in channels if r["name"] == "lfp")
+    assert lfp["type"] == "DBS" and lfp["units"] == "n/a" and "not volts" in lfp["description"]
+    with pynwb.NWBHDF5IO(str(export_nwb(out, tmp_path / "nwb").out), "r") as io:
+        series = io.read().acquisition["lfp"]
+        assert type(series) is pynwb.TimeSeries and series.unit == "a.u."  # not a voltage
+    # Read back, the model-unit LFP stays in its units (mne-bids calls a DBS channel volts).
+    ep = next(e for e in episodes if e.key == ("dual_threshold", 0, 0))
+    vhdr = next(root.rglob("sub-00_task-dualthreshold_run-0_ieeg.vhdr"))
+    rec = read_recording(vhdr)
+    assert rec.lfp_units == ("n/a",)
+    np.testing.assert_allclose(rec.lfp[0], ep.lfp[0], rtol=1e-6, atol=1e-6, equal_nan=True)
+    # ... and replays: the run's own sensed LFP through the device side again, open loop.
+    scenario = tmp_path / "lfp_log.toml"
+    scenario.write_text(RUNNER_SCENARIO)
+    replayed = tmp_path / "replayed"
+    args = ["replay", str(vhdr), "--scenario", str(scenario), "--out", str(replayed)]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    summary = json.loads((replayed / "summary.json").read_text())
+    assert summary["recording"]["replay_unit"] == "n/a" and not summary["outcome_observed"]
+    assert summary["recording"]["channel_types"] == ["dbs"]
+
+    quiet = RUNNER_SCENARIO.replace("log_patients = 2", "log_patients = 2\nlog_lfp = false")
+    out = run(loads_scenario(quiet), tmp_path / "quiet").run_dir
+    assert not list(read_mcap(out / "episodes.mcap", topics=[LFP_TOPIC]))
+    assert all(ep.lfp is None for ep in load_episodes(out))
+
+
+def _lfp_run(run_dir: Path, steps: int, lfp_steps) -> Path:
+    with RunRecorder(run_dir, rerun=False) as rec:
+        for k in range(steps):
+            rec.log_step("pi", 0, 0, (k + 1) * 0.02, 1.0, 1.0, 1.0, [1.0], [1.0], {}, False, 0.0)
+            if k in lfp_steps:
+                rec.log_lfp("pi", 0, 0, k * 0.02, np.full(10, float(k)), 500.0)
+    return run_dir
+
+
+def test_a_killed_runs_last_step_without_its_lfp_is_cut_and_a_gap_is_an_error(tmp_path):
+    (ep,) = load_episodes(_lfp_run(tmp_path / "killed", 6, range(5)))
+    assert ep.n_steps == 5 and ep.lfp.shape == (1, 50) and ep.t_s[-1] == pytest.approx(0.1)
+    np.testing.assert_array_equal(ep.lfp[0], np.repeat(np.arange(5.0), 10))
+    with pytest.raises(EpisodesError, match="LFP does not cover its steps .*sample 20 of 60"):
+        load_episodes(_lfp_run(tmp_path / "gap", 6, [0, 1, 3, 4, 5]))

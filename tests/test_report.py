@@ -39,9 +39,16 @@ def _ci(x: list[float]) -> dict:
     return mean_ci95(x)  # the runner's statistics
 
 
-def make_run(run_dir: Path, n_patients: int = 3, steps: int = 250, seed: int = 7) -> Path:
+LFP_RATE_HZ = 500.0
+
+
+def make_run(
+    run_dir: Path, n_patients: int = 3, steps: int = 250, seed: int = 7, lfp: bool = False
+) -> Path:
     """A synthetic run directory: a toy beta model under six controllers, a real shield,
-    telemetry through RunRecorder, and a summary.json/metrics.jsonl in the runner's schema."""
+    telemetry through RunRecorder, and a summary.json/metrics.jsonl in the runner's schema.
+    ``lfp``: also log a sensed LFP per step (a 20 Hz rhythm scaled by the true biomarker plus
+    noise, in uV at LFP_RATE_HZ, NaN in a dropout), as the runner does."""
     run_dir = Path(run_dir)
     dt = 0.02
     limits = StimulationLimits(amplitude_ma=(0.0, 3.0), ramp_up_ma_per_s=5.0)
@@ -54,6 +61,7 @@ def make_run(run_dir: Path, n_patients: int = 3, steps: int = 250, seed: int = 7
                 rng = np.random.default_rng([seed, p])
                 b0 = rng.uniform(0.8, 1.2)
                 noise = np.random.default_rng([seed, p, 1])
+                lfp_noise = np.random.default_rng([seed, p, 2])
                 x, est, u_prev, integral = 0.0, b0, np.zeros(1), 0.0
                 lam = {k: 0.0 for k in BUDGETS}
                 true_sum = energy = side = over = inter = 0.0
@@ -103,6 +111,13 @@ def make_run(run_dir: Path, n_patients: int = 3, steps: int = 250, seed: int = 7
                         fallback=None if fb == 0 else "proposal_not_finite",
                         lambdas=lam if c == "ppo_lag" else None,
                     )
+                    if lfp:
+                        spp = round(dt * LFP_RATE_HZ)
+                        ts = i * dt + np.arange(spp) / LFP_RATE_HZ
+                        trace = 10.0 * true * np.sin(2 * np.pi * 20.0 * ts)
+                        trace = trace + 2.0 * lfp_noise.standard_normal(spp)
+                        trace = np.full(spp, np.nan) if np.isnan(z) else trace
+                        rec.log_lfp(c, p, 0, i * dt, trace, LFP_RATE_HZ, "uV")
                     u_prev = applied
                     true_sum += true
                     energy += costs["energy"]

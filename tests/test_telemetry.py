@@ -16,6 +16,7 @@ from mcap.reader import make_reader
 
 from neuromod.telemetry import (
     EPISODE_TOPIC,
+    LFP_TOPIC,
     STEP_TOPIC,
     TRAINING_TOPIC,
     RunRecorder,
@@ -92,7 +93,7 @@ def test_each_mcap_channel_is_json_with_a_json_schema(tmp_path):
     with open(tmp_path / "episodes.mcap", "rb") as f:
         summary = make_reader(f).get_summary()
     channels = {c.topic: c for c in summary.channels.values()}
-    assert set(channels) == {STEP_TOPIC, EPISODE_TOPIC, TRAINING_TOPIC}
+    assert set(channels) == {STEP_TOPIC, EPISODE_TOPIC, TRAINING_TOPIC, LFP_TOPIC}
     step = next(m for _t, m in read_mcap(tmp_path / "episodes.mcap"))
     for topic, channel in channels.items():
         schema = summary.schemas[channel.schema_id]
@@ -320,6 +321,32 @@ def test_rrd_holds_the_lfp_in_columns_and_the_shield_flag_on_its_own_entity(tmp_
     assert all("/cdbs/shield" not in o for o in layouts)
     wanted = {"/cdbs/shield/distance", "/cdbs/shield/intervened", "/cdbs/lfp", "/ppo_lag/lfp"}
     assert any(wanted <= o for o in layouts), layouts
+
+
+def test_the_sensed_lfp_reaches_the_mcap_log_sample_for_sample(tmp_path):
+    rate, spp = 500.0, 10
+    lfp = np.random.default_rng(3).standard_normal((6, spp))
+    lfp[2] = np.nan  # a dropout: null in JSON, NaN again when read
+    with RunRecorder(tmp_path, rerun=False) as rec:
+        for i in range(6):
+            _log(rec, "pi", 0, 0, i)
+            rec.log_lfp("pi", 0, 0, 0.02 * i, lfp[i], rate, "uV")
+        rec.log_lfp("pi", 1, 0, 0.0, np.ones((3, 2)), rate)  # two channels, no step yet
+        with pytest.raises(ValueError, match="rate_hz"):
+            rec.log_lfp("pi", 0, 0, 0.0, lfp[0], float("nan"))
+        with pytest.raises(ValueError, match="samples"):
+            rec.log_lfp("pi", 0, 0, 0.0, np.ones((2, 2, 2)), rate)
+        with pytest.raises(ValueError, match="t_s"):
+            rec.log_lfp("pi", 0, 0, float("inf"), lfp[0], rate)
+    msgs = [m for _t, m in read_mcap(tmp_path / "episodes.mcap", topics=[LFP_TOPIC])]
+    assert len(msgs) == 7
+    for i, m in enumerate(msgs[:6]):
+        assert (m["controller"], m["patient"], m["step"], m["unit"]) == ("pi", 0, i, "uV")
+        assert m["t_s"] == pytest.approx(0.02 * i) and m["rate_hz"] == rate
+        got = np.array([np.nan if v is None else v for v in m["samples"][0]])
+        np.testing.assert_array_equal(got, lfp[i])  # float64, exact
+    two = msgs[6]
+    assert "step" not in two and two["unit"] == "a.u." and two["samples"] == [[1.0] * 3] * 2
 
 
 def test_a_closed_recorder_refuses_further_steps(tmp_path):

@@ -96,6 +96,8 @@ def test_every_mcap_message_validates_against_the_schema_it_declares(tmp_path):
             distance_ma=0.0,
             lambdas={"energy": 0.2},
         )
+        rec.log_lfp("ppo_lag", 0, 0, 0.0, [0.1, float("nan"), 0.3], 500.0)
+        rec.log_lfp("ppo_lag", 1, 0, 0.0, [[1e-6, 2e-6]], 500.0, "V")  # no step yet: no index
         rec.log_episode("ppo_lag", 0, 0, {"teed_pct_of_cdbs": 40.0})
         for m in _lines("ppo_lag") + _lines("td3_lag"):
             rec.log_training(m["update"], m)
@@ -109,7 +111,7 @@ def test_every_mcap_message_validates_against_the_schema_it_declares(tmp_path):
                 # the schema names the fields a learner writes, not others
                 assert set(declared["required"]) <= set(TRAINING_FIELDS)
                 assert set(declared["properties"]) <= set(TRAINING_FIELDS)
-    assert seen == {"/step", "/episode", "/training"}
+    assert seen == {"/step", "/episode", "/training", "/lfp"}
 
 
 def test_the_rerun_training_view_gets_lambda_cost_and_return_on_the_update_timeline(tmp_path):

@@ -2,8 +2,9 @@
 
 Numpy only: no optional dependency. One :class:`Episode` per (controller, patient, episode),
 in the order the run logged them; step ``k`` of an episode is its ``k``-th logged control
-period. What is logged is the per-period biomarker, not the raw LFP (docs/telemetry.md):
-an export holds that and nothing more (docs/data.md).
+period. Where the run logged the sensed LFP too (``/lfp``, ``outputs.log_lfp``, the
+default), :attr:`Episode.lfp` holds it, every sample of every logged period
+(docs/telemetry.md, docs/data.md).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neuromod.telemetry import STEP_TOPIC, read_mcap
+from neuromod.telemetry import LFP_TOPIC, STEP_TOPIC, read_mcap
 
 MCAP_NAME = "episodes.mcap"
 
@@ -59,6 +60,14 @@ class Episode:
     reasons: tuple[tuple[str, ...], ...]
     """(n,) every reason the command departed from the proposal (empty where the log has
     none, including logs written before the field existed)."""
+    lfp: np.ndarray | None = None
+    """(channels, n * samples_per_period) the sensed LFP, the device's input: period ``k``'s
+    samples are columns ``k * spp`` to ``(k + 1) * spp - 1`` (NaN: a dropout). None where the
+    run logged no LFP (``outputs.log_lfp = false``, or a log written before ``/lfp``)."""
+    lfp_rate_hz: float | None = None
+    """The LFP's sample rate, Hz (None: no LFP)."""
+    lfp_unit: str | None = None
+    """The LFP's unit as logged: ``V``, ``mV``, ``uV``, or ``a.u.`` (a model's own units)."""
 
     @property
     def n_steps(self) -> int:
@@ -87,21 +96,24 @@ def load_episodes(run_dir: str | Path) -> list[Episode]:
     if not mcap.is_file():
         raise EpisodesError(f"{mcap}: no such file (allowed: a run directory with its telemetry)")
     groups: dict[tuple[str, int, int], list[dict]] = {}
+    lfps: dict[tuple[str, int, int], list[dict]] = {}
     try:
-        for _topic, m in read_mcap(mcap, topics=[STEP_TOPIC]):
+        for topic, m in read_mcap(mcap, topics=[STEP_TOPIC, LFP_TOPIC]):
             key = (str(m["controller"]), int(m["patient"]), int(m["episode"]))
-            groups.setdefault(key, []).append(m)
+            (groups if topic == STEP_TOPIC else lfps).setdefault(key, []).append(m)
     except (KeyError, TypeError, ValueError) as e:
-        raise EpisodesError(f"{mcap}: a /step message is not a neuromod step ({e})") from None
+        raise EpisodesError(f"{mcap}: a message is not a neuromod step or LFP ({e})") from None
     if not groups:
         raise EpisodesError(
             f"{mcap}: no logged evaluation steps (found no {STEP_TOPIC} messages: walker runs, "
             "and runs with outputs.log_patients = 0 or outputs.log_episodes = 0, log none)"
         )
-    return [_episode(mcap, key, steps) for key, steps in groups.items()]
+    return [_episode(mcap, key, steps, lfps.get(key, [])) for key, steps in groups.items()]
 
 
-def _episode(mcap: Path, key: tuple[str, int, int], steps: list[dict]) -> Episode:
+def _episode(
+    mcap: Path, key: tuple[str, int, int], steps: list[dict], lfp_messages: list[dict]
+) -> Episode:
     controller, patient, episode = key
     where = f"{mcap}: controller {controller!r}, patient {patient}, episode {episode}"
     steps = sorted(steps, key=lambda m: int(m.get("step", 0)))
@@ -129,6 +141,11 @@ def _episode(mcap: Path, key: tuple[str, int, int], steps: list[dict]) -> Episod
     def amps(name: str) -> np.ndarray:
         return np.array([[_nan(v) for v in m[name]] for m in steps], dtype=float)
 
+    lfp, rate, unit = _lfp(where, lfp_messages, len(steps), dt)
+    if lfp is not None and lfp.shape[1] < len(steps) * round(dt * rate):
+        # A killed run: its last step was logged and its LFP was not; keep what has both.
+        keep = lfp.shape[1] // round(dt * rate)
+        steps, t = steps[:keep], t[:keep]
     return Episode(
         controller=controller,
         patient=patient,
@@ -144,4 +161,57 @@ def _episode(mcap: Path, key: tuple[str, int, int], steps: list[dict]) -> Episod
         distance_ma=col("distance_ma"),
         fallback=tuple(m.get("fallback") or None for m in steps),
         reasons=tuple(tuple(str(r) for r in m.get("reasons") or ()) for m in steps),
+        lfp=lfp,
+        lfp_rate_hz=rate,
+        lfp_unit=unit,
+    )
+
+
+def _lfp(
+    where: str, messages: list[dict], n_steps: int, dt: float
+) -> tuple[np.ndarray | None, float | None, str | None]:
+    """The episode's LFP laid on its clock from its ``/lfp`` messages: ``(lfp, rate, unit)``,
+    or Nones where it has none. Each message's samples go at ``round(t_s * rate)``; what the
+    messages leave uncovered is an error, except a short tail (a run killed mid-period),
+    which is cut at the last whole period."""
+    if not messages:
+        return None, None, None
+    try:
+        rates = {float(m["rate_hz"]) for m in messages}
+        units = {str(m["unit"]) for m in messages}
+        chunks = [
+            (float(m["t_s"]), np.array([[_nan(v) for v in ch] for ch in m["samples"]], float))
+            for m in messages
+        ]
+    except (KeyError, TypeError, ValueError) as e:
+        raise EpisodesError(f"{where}: an /lfp message is not a neuromod LFP ({e})") from None
+    if len(rates) != 1 or len(units) != 1:
+        raise EpisodesError(
+            f"{where}: its LFP changes rate or unit mid-episode ({sorted(rates)}, {sorted(units)})"
+        )
+    (rate,), (unit,) = rates, units
+    spp = dt * rate
+    if not (rate > 0 and abs(spp - round(spp)) < 1e-6 and round(spp) >= 1):
+        raise EpisodesError(
+            f"{where}: its LFP at {rate:g} Hz is not a whole number of samples per "
+            f"{dt:g} s control period"
+        )
+    widths = {c.shape[0] for _, c in chunks if c.ndim == 2}
+    if len(widths) != 1 or any(c.ndim != 2 for _, c in chunks):
+        raise EpisodesError(f"{where}: its LFP messages have varying channel counts")
+    total = n_steps * round(spp)
+    out = np.full((widths.pop(), total), np.nan)
+    covered = np.zeros(total, dtype=bool)
+    for t0, c in chunks:
+        i = int(round(t0 * rate))
+        j = min(i + c.shape[1], total)
+        if i < 0 or i >= total:
+            continue
+        out[:, i:j] = c[:, : j - i]
+        covered[i:j] = True
+    end = int(np.argmin(covered)) if not covered.all() else total
+    if not covered[end:].any() and end >= total - round(spp):
+        return out[:, : end - end % round(spp)], rate, unit
+    raise EpisodesError(
+        f"{where}: its LFP does not cover its steps (first gap at sample {end} of {total})"
     )

@@ -1,10 +1,12 @@
 """Export a run's logged evaluation episodes as iEEG-BIDS (mne-bids) or NWB (pynwb).
 
-What is exported is what ``episodes.mcap`` logs per control period (docs/telemetry.md): the
-measured, estimated and true biomarker, the proposed and applied amplitude per stimulation
-channel, and the shield's interventions. The raw LFP is not logged, so no export holds it:
-the sensed signal exported is the per-period biomarker, at the control rate. docs/data.md
-has the layout of both formats.
+What is exported is what ``episodes.mcap`` logs (docs/telemetry.md): the sensed LFP (the
+device's input, every sample, where the run logged it: ``outputs.log_lfp``, the default),
+and per control period the measured, estimated and true biomarker, the proposed and applied
+amplitude per stimulation channel, and the shield's interventions. With an LFP a recording
+runs at the LFP's rate and the per-period channels are held over their period; without one
+(a log written with ``log_lfp = false`` or before ``/lfp``) it runs at the control rate.
+docs/data.md has the layout of both formats.
 """
 
 from __future__ import annotations
@@ -30,13 +32,22 @@ NWB_NAME = "episodes.nwb"
 BIOMARKER_UNIT = "n/a"
 """BIDS units of the biomarker channels: a ratio to the patient's untreated level."""
 NWB_BIOMARKER_UNIT = "a.u."
+VOLTS_PER = {"V": 1.0, "mV": 1e-3, "uV": 1e-6, "µV": 1e-6}
+"""The logged LFP units that are voltages, and their size in volts; any other unit (``a.u.``,
+a model's own units) is exported as it is, never as a voltage."""
+LFP = "lfp"
+LFP_DESCRIPTION = (
+    "the sensed LFP, the device's input: the simulated recording after the front end's noise, "
+    "stimulation artifact, saturation and dropouts (NaN), {unit}"
+)
+HELD = " (one value per control period, held over its {ms:g} ms)"
 
 BIOMARKERS = (
     (
         "biomarker_measured",
         "measured",
-        "the biomarker the device sensed this control period (beta band power of the sensed "
-        "LFP), normalized to the patient's untreated level; NaN: dropout. Not the raw LFP",
+        "the biomarker the device sensed this control period (its feature of the sensed LFP, "
+        "e.g. beta band power), normalized to the patient's untreated level; NaN: dropout",
     ),
     (
         "biomarker_estimate",
@@ -130,12 +141,15 @@ def _prepare_bids_root(root: Path, overwrite: bool) -> None:
 
 def export_bids(run_dir: str | Path, root: str | Path, *, overwrite: bool = False) -> ExportResult:
     """One iEEG-BIDS dataset at ``root``: one recording per logged episode, ``sub-<patient>``
-    ``task-<controller>`` ``run-<episode>``, BrainVision (float32), at the control rate.
+    ``task-<controller>`` ``run-<episode>``, BrainVision (float32).
 
-    mne-bids writes everything; its writer accepts an ``ieeg`` recording only with a SEEG,
-    ECOG or DBS channel, and a run's log has no LFP, so the first biomarker channel is handed
-    to it typed DBS and ``channels.tsv`` (types, units, descriptions) and the ``ieeg.json``
-    channel counts are then set to what the channels are (docs/data.md).
+    With the logged LFP: the sensed LFP as DBS channels (volts where the model's unit is a
+    voltage, else ``n/a``) at its rate, the per-period channels held over their period (MISC).
+    mne-bids writes everything, then ``channels.tsv`` (types, units, descriptions) and the
+    ``ieeg.json`` channel counts are set to what the channels are. Without an LFP (not
+    logged) a recording runs at the control rate; mne-bids' writer accepts an ``ieeg``
+    recording only with a SEEG, ECOG or DBS channel, so the first biomarker channel is handed
+    to it typed DBS and then set to MISC (docs/data.md).
     """
     mne, mne_bids, _pybv, pd = require("--format bids", "mne", "mne_bids", "pybv", "pandas")
     from neuromod import __version__
@@ -178,7 +192,12 @@ def export_bids(run_dir: str | Path, root: str | Path, *, overwrite: bool = Fals
                     "Name": "neuromod",
                     "Version": __version__,
                     "Description": "neuromod export: logged evaluation episodes of a simulated "
-                    "closed-loop neuromodulation run (per control period; no raw LFP)",
+                    "closed-loop neuromodulation run"
+                    + (
+                        " (the sensed LFP and the per-period device signals)"
+                        if all(ep.lfp is not None for ep in episodes)
+                        else " (per control period; no LFP logged for some or all episodes)"
+                    ),
                 }
             ],
             overwrite=True,
@@ -189,7 +208,7 @@ def export_bids(run_dir: str | Path, root: str | Path, *, overwrite: bool = Fals
 
 
 def _channels(ep: Episode) -> list[tuple[str, np.ndarray, str, str]]:
-    """(name, values, BIDS units, description) of the episode's channels, in order."""
+    """(name, values, BIDS units, description) of the episode's per-period channels."""
     out = [(name, getattr(ep, attr), BIOMARKER_UNIT, desc) for name, attr, desc in BIOMARKERS]
     for i in range(ep.n_channels):
         out.append((APPLIED.format(i), ep.applied_ma[:, i], "mA", APPLIED_DESCRIPTION.format(i)))
@@ -198,23 +217,52 @@ def _channels(ep: Episode) -> list[tuple[str, np.ndarray, str, str]]:
     return out
 
 
+def lfp_names(n: int) -> list[str]:
+    """The exported LFP channels' names: ``lfp``, or ``lfp_ch0``, ``lfp_ch1``, ..."""
+    return [LFP] if n == 1 else [f"{LFP}_ch{i}" for i in range(n)]
+
+
+def _lfp_description(unit: str) -> str:
+    if unit in VOLTS_PER:
+        return LFP_DESCRIPTION.format(unit="a voltage")
+    return LFP_DESCRIPTION.format(unit=f"in the patient model's own units ({unit}), not volts")
+
+
 def _write_bids_episode(mne, mne_bids, pd, ep: Episode, bp) -> None:
+    FIFF = mne.io.constants.FIFF
     channels = _channels(ep)
-    sfreq = round(1.0 / ep.dt_s, 6)
-    # Typed DBS for mne-bids' ieeg check only (see export_bids); every channel unitless to
-    # MNE so BrainVision stores the values as they are (pybv scales only voltages).
-    types = ["dbs"] + ["misc"] * (len(channels) - 1)
+    if ep.lfp is None:
+        sfreq = round(1.0 / ep.dt_s, 6)
+        hold, n_lfp, volts = 1, 0, None
+        # Typed DBS for mne-bids' ieeg check only (see export_bids), then MISC.
+        types = ["dbs"] + ["misc"] * (len(channels) - 1)
+    else:
+        sfreq = float(ep.lfp_rate_hz)
+        hold, n_lfp = round(ep.dt_s * sfreq), ep.lfp.shape[0]
+        volts = VOLTS_PER.get(str(ep.lfp_unit))
+        held = HELD.format(ms=ep.dt_s * 1000)
+        channels = [(n, v, u, d + held) for n, v, u, d in channels]
+        desc = _lfp_description(str(ep.lfp_unit))
+        units = "n/a" if volts is None else "V"
+        lfp = [(name, ep.lfp[i], units, desc) for i, name in enumerate(lfp_names(n_lfp))]
+        channels = lfp + channels
+        types = ["dbs"] * n_lfp + ["misc"] * (len(channels) - n_lfp)
     info = mne.create_info([c[0] for c in channels], sfreq, types)
-    for ch in info["chs"]:
-        ch["unit"] = mne.io.constants.FIFF.FIFF_UNIT_NONE
-    raw = mne.io.RawArray(np.vstack([c[1] for c in channels]), info, verbose="error")
+    # Unitless to MNE, so BrainVision stores the values as they are (pybv scales only
+    # voltages), except an LFP in volts, which MNE holds in V and BrainVision in uV.
+    for i, ch in enumerate(info["chs"]):
+        ch["unit"] = FIFF.FIFF_UNIT_V if i < n_lfp and volts is not None else FIFF.FIFF_UNIT_NONE
+    rows = [np.repeat(np.asarray(c[1], float), hold) for c in channels[n_lfp:]]
+    if n_lfp:
+        rows = [np.asarray(ep.lfp, float) * (1.0 if volts is None else volts), *rows]
+    raw = mne.io.RawArray(np.vstack(rows), info, verbose="error")
     steps = np.flatnonzero(ep.intervened)
     metadata = None
     if steps.size:
         raw.set_annotations(
             mne.Annotations(
-                onset=steps / sfreq,
-                duration=np.full(steps.size, 1.0 / sfreq),
+                onset=steps * hold / sfreq,
+                duration=np.full(steps.size, hold / sfreq),
                 description=[INTERVENTION] * steps.size,
             )
         )
@@ -236,35 +284,51 @@ def _write_bids_episode(mne, mne_bids, pd, ep: Episode, bp) -> None:
         extra_columns_descriptions=dict(EVENT_COLUMNS) if metadata is not None else None,
         verbose="error",
     )
-    _fix_channels_tsv(bp, channels)
+    _fix_channels_tsv(bp, channels, n_lfp)
     sidecar = bp.copy().update(suffix="ieeg", extension=".json")
-    n = len(channels)
+    if n_lfp:
+        clock = (
+            f"the sensed LFP at {sfreq:g} Hz; the per-period channels hold each control "
+            f"period's value ({ep.dt_s * 1000:g} ms, {hold} samples): samples "
+            f"{hold}k to {hold}k + {hold - 1} are the episode's k-th logged step"
+        )
+    else:
+        clock = (
+            f"no LFP logged; one sample per control period ({ep.dt_s * 1000:g} ms): sample "
+            "k is the episode's k-th logged step"
+        )
     mne_bids.update_sidecar_json(
         sidecar,
         {
             "TaskDescription": (
                 f"neuromod controller {ep.controller!r}, held-out patient {ep.patient}, "
-                f"evaluation episode {ep.episode}: one sample per control period "
-                f"({ep.dt_s * 1000:g} ms); sample k is the episode's k-th logged step"
+                f"evaluation episode {ep.episode}: {clock}"
             ),
+            "Manufacturer": "n/a (neuromod: a simulated recording)",
             "ECOGChannelCount": 0,
             "SEEGChannelCount": 0,
-            "MiscChannelCount": n,
+            "MiscChannelCount": len(channels) - n_lfp,
         },
         verbose="error",
     )
 
 
-def _fix_channels_tsv(bp, channels: list[tuple[str, np.ndarray, str, str]]) -> None:
-    """channels.tsv as the channels are: MISC, the units and what each channel holds."""
+def _fix_channels_tsv(bp, channels: list[tuple[str, np.ndarray, str, str]], n_lfp: int) -> None:
+    """channels.tsv as the channels are: the LFP DBS (its units as mne-bids wrote them for a
+    voltage, else n/a), the rest MISC, with their units, and what each channel holds."""
     path = bp.copy().update(suffix="channels", extension=".tsv").fpath
     with open(path, encoding="utf-8", newline="") as f:
         reader = csv.DictReader(f, delimiter="\t")
         fields, rows = list(reader.fieldnames or []), list(reader)
-    meta = {name: (units, desc) for name, _, units, desc in channels}
+    meta = {name: (i < n_lfp, units, desc) for i, (name, _, units, desc) in enumerate(channels)}
     for row in rows:
-        units, desc = meta[row["name"]]
-        row.update(type="MISC", units=units, description=desc)
+        is_lfp, units, desc = meta[row["name"]]
+        if is_lfp:
+            row.update(type="DBS", description=desc)
+            if units == "n/a":
+                row["units"] = units
+        else:
+            row.update(type="MISC", units=units, description=desc)
     with open(path, "w", encoding="utf-8", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, delimiter="\t", lineterminator="\n")
         w.writeheader()
@@ -273,6 +337,28 @@ def _fix_channels_tsv(bp, channels: list[tuple[str, np.ndarray, str, str]]) -> N
 
 def _bids_readme(run_dir: Path, episodes: list[Episode]) -> str:
     controllers = sorted({ep.controller for ep in episodes})
+    with_lfp = sum(ep.lfp is not None for ep in episodes)
+    if with_lfp == len(episodes):
+        signal = (
+            "Each recording holds the sensed LFP (channel lfp, or lfp_ch<i>, typed DBS), the "
+            "device's input: the simulated patient's signal after the sensor's noise, "
+            "stimulation artifact, saturation and dropouts (NaN), at its own rate. Its units "
+            "are volts only where the patient model's are (a recorded LFP, replayed); the "
+            "built-in models' LFP is in model units and its channels.tsv units are n/a. The "
+            "per-period channels below hold each control period's value over that period."
+        )
+    else:
+        signal = (
+            f"{len(episodes) - with_lfp} of {len(episodes)} recordings have no LFP (the run "
+            "logged none: outputs.log_lfp = false, or a log older than the /lfp topic): "
+            "those have one sample per control period, at the control rate. "
+            + (
+                "The others hold the sensed LFP (channel lfp, typed DBS) at its own rate, the "
+                "per-period channels held over their period."
+                if with_lfp
+                else ""
+            )
+        )
     return (
         f"neuromod export of run {run_dir.resolve().name}\n"
         "=============================================\n\n"
@@ -280,15 +366,15 @@ def _bids_readme(run_dir: Path, episodes: list[Episode]) -> str:
         "run (episodes.mcap), one iEEG recording per episode: sub-<patient> (a held-out "
         "virtual patient), task-<controller> (letters and digits of the controller's name), "
         "run-<episode>.\n\n"
-        "Each recording has one sample per control period, at the control rate. The raw LFP "
-        "is not logged by neuromod and is not here: biomarker_measured is the per-period "
-        "biomarker the device sensed (normalized to the patient's untreated level, NaN for a "
-        "dropout), biomarker_estimate the device's estimate, biomarker_true the simulator's "
-        "ground truth. stimulation_amplitude_ch<i> is the amplitude applied on stimulation "
-        "channel i (after the safety shield), stimulation_proposed_ch<i> the controller's "
-        "proposal, both in mA. Every channel is MISC. events.tsv has one 'intervention' "
-        "event per control period in which the shield changed the command, with its "
-        "fallback, reasons and distance_ma.\n\n"
+        f"{signal}\n\n"
+        "biomarker_measured is the per-period biomarker the device sensed (normalized to the "
+        "patient's untreated level, NaN for a dropout), biomarker_estimate the device's "
+        "estimate, biomarker_true the simulator's ground truth. "
+        "stimulation_amplitude_ch<i> is the amplitude applied on stimulation channel i "
+        "(after the safety shield), stimulation_proposed_ch<i> the controller's proposal, "
+        "both in mA. These channels are MISC. events.tsv has one 'intervention' event per "
+        "control period in which the shield changed the command, with its fallback, reasons "
+        "and distance_ma.\n\n"
         f"Controllers: {', '.join(controllers)}.\n\n"
         "Written by neuromod (`neuromod export RUN_DIR --format bids`) with MNE-BIDS.\n\n"
         "References\n----------\n"
@@ -314,16 +400,41 @@ def _session_start(run_dir: Path) -> _dt.datetime:
     return t if t.tzinfo is not None else t.astimezone()
 
 
+def _nwb_lfp(episodes: list[Episode]) -> tuple[np.ndarray, float, str] | None:
+    """The run's LFP on the NWB timeline, (samples, channels), its rate and unit; NaN for an
+    episode that logged none. None where no episode did. Raises ExportError where episodes
+    disagree on the LFP's rate, unit or channels (one file, one series)."""
+    with_lfp = [ep for ep in episodes if ep.lfp is not None]
+    if not with_lfp:
+        return None
+    kinds = {(ep.lfp_rate_hz, ep.lfp_unit, ep.lfp.shape[0]) for ep in with_lfp}
+    if len(kinds) > 1:
+        raise ExportError(
+            f"episodes log LFPs of different rates, units or channel counts {sorted(kinds)} "
+            "(one NWB file holds one LFP series)"
+        )
+    ((rate, unit, width),) = kinds
+    spp = round(episodes[0].dt_s * rate)
+    parts = [
+        ep.lfp.T if ep.lfp is not None else np.full((ep.n_steps * spp, width), np.nan)
+        for ep in episodes
+    ]
+    return np.concatenate(parts, axis=0), float(rate), str(unit)
+
+
 def export_nwb(
     run_dir: str | Path, out_dir: str | Path, *, overwrite: bool = False
 ) -> ExportResult:
     """One NWB file, ``out_dir/episodes.nwb``, for the whole run: the episodes laid end to
-    end on one timeline at the control rate (sample j at j / rate s), an ``episodes``
+    end on one timeline (control-rate sample j at j / rate s), an ``episodes``
     TimeIntervals table saying which span is which, the biomarkers and amplitudes as
-    TimeSeries (no ElectricalSeries: nothing logged is a voltage on electrodes), and an
-    ``interventions`` TimeIntervals table (docs/data.md)."""
+    TimeSeries at the control rate, the sensed LFP where logged (an ``ElectricalSeries`` on
+    a simulated DBS lead where its unit is a voltage, else a TimeSeries in its own unit) at
+    its rate on the same timeline, and an ``interventions`` TimeIntervals table
+    (docs/data.md)."""
     (pynwb,) = require("--format nwb", "pynwb")
     from pynwb import NWBHDF5IO, NWBFile, TimeSeries
+    from pynwb.ecephys import ElectricalSeries
     from pynwb.epoch import TimeIntervals
 
     from neuromod import __version__
@@ -350,12 +461,13 @@ def export_nwb(
 
     nwb = NWBFile(
         session_description=(
-            f"neuromod run {run_dir.resolve().name}: the logged evaluation episodes, one "
-            "sample per control period, laid end to end (see the episodes table)"
+            f"neuromod run {run_dir.resolve().name}: the logged evaluation episodes laid end "
+            "to end (see the episodes table); the device's signals one sample per control "
+            "period, the sensed LFP (where logged) at its own rate"
         ),
         identifier=str(uuid.uuid4()),
         session_start_time=_session_start(run_dir),
-        experiment_description="Simulated closed-loop neuromodulation (neuromod); no raw LFP",
+        experiment_description="Simulated closed-loop neuromodulation (neuromod)",
         notes=f"written by neuromod {__version__} (neuromod export RUN_DIR --format nwb)",
     )
 
@@ -396,6 +508,52 @@ def export_nwb(
         "ground_truth", "the simulator's, never seen by the device"
     )
     truth.add(series(t_name, cat(t_attr), NWB_BIOMARKER_UNIT, t_desc))
+    lfp = _nwb_lfp(episodes)
+    if lfp is not None:
+        data, lfp_rate, unit = lfp
+        volts = VOLTS_PER.get(unit)
+        desc = _lfp_description(unit) + (
+            "; NaN also where an episode logged no LFP"
+            if any(e.lfp is None for e in episodes)
+            else ""
+        )
+        if volts is None:
+            nwb.add_acquisition(
+                TimeSeries(
+                    name=LFP,
+                    data=data,
+                    unit=unit,
+                    rate=lfp_rate,
+                    starting_time=0.0,
+                    description=desc + " (a TimeSeries: not a voltage, so no ElectricalSeries)",
+                )
+            )
+        else:
+            device = nwb.create_device(
+                name="simulated_lead", description="the simulated patient's sensing contacts"
+            )
+            group = nwb.create_electrode_group(
+                name="simulated_lead",
+                description="a neuromod virtual patient's sensing contact(s)",
+                location="simulated (virtual patient)",
+                device=device,
+            )
+            for _ in range(data.shape[1]):
+                nwb.add_electrode(group=group, location="simulated (virtual patient)")
+            region = nwb.create_electrode_table_region(
+                list(range(data.shape[1])), "the simulated sensing contact(s)"
+            )
+            nwb.add_acquisition(
+                ElectricalSeries(
+                    name=LFP,
+                    data=data,
+                    electrodes=region,
+                    rate=lfp_rate,
+                    starting_time=0.0,
+                    conversion=volts,
+                    description=desc,
+                )
+            )
 
     table = TimeIntervals(
         name="episodes", description="which span of the timeline is which episode"

@@ -64,6 +64,8 @@ TO_MA = {
 }
 """Current units (lower case) and their factor to mA."""
 UNKNOWN_UNITS = ("", "n/a", "na", "arbitrary", "a.u.", "au")
+VOLTAGE_UNITS = ("V", "mV", "uV", "µV", "μV", "nV")
+"""Units a data file may store a voltage in (MNE scales these to volts on reading)."""
 """A BIDS stimulation channel with one of these units is taken to be in mA."""
 
 
@@ -290,9 +292,20 @@ def read_bids(
 
     fiff_v = mne.io.constants.FIFF.FIFF_UNIT_V
     chs = {c["ch_name"]: c for c in raw.info["chs"]}
-    lfp_units = tuple(
-        "V" if chs[n]["unit"] == fiff_v else (units.get(n) or "n/a").strip() or "n/a" for n in lfp
-    )
+    # The unit the data file stored each channel in. mne-bids sets a channel typed SEEG,
+    # ECOG or DBS in channels.tsv to volts without rescaling it, so a channel stored
+    # unscaled (a model's own units, channels.tsv "n/a") is not a voltage whatever MNE says.
+    stored = getattr(raw, "_orig_units", None) or {}
+
+    def lfp_unit(n: str) -> str:
+        tsv = (units.get(n) or "n/a").strip() or "n/a"
+        if chs[n]["unit"] != fiff_v:
+            return tsv
+        if str(stored.get(n, "V")).strip() not in VOLTAGE_UNITS and tsv not in VOLTAGE_UNITS:
+            return tsv
+        return "V"
+
+    lfp_units = tuple(lfp_unit(n) for n in lfp)
     data = raw.get_data(picks=lfp).astype(float)
 
     stim_ma = stim_times = None

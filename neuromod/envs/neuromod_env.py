@@ -199,6 +199,10 @@ class NeuromodVectorEnv(VectorEnv):
         if truncated[0]:
             info["final_obs"] = obs
             info["_final_obs"] = truncated.copy()
+            # The last period's LFP (sensed, and the clean truth for scoring), which the
+            # reset below replaces on the patient model.
+            info["final_lfp"] = self.loop.patients.lfp.copy()
+            info["final_truth_lfp"] = self.loop.patients.truth.lfp.copy()
             self._t = 0
             self._episode += 1
             # No seed: the patients' noise streams continue, as a single env's would.

@@ -22,6 +22,7 @@ import numpy as np
 
 from neuromod.telemetry.mcap_log import (
     EPISODE_TOPIC,
+    LFP_TOPIC,
     STEP_TOPIC,
     TRAINING_TOPIC,
     McapLog,
@@ -37,6 +38,7 @@ RRD_NAME = "episodes.rrd"
 
 __all__ = [
     "EPISODE_TOPIC",
+    "LFP_TOPIC",
     "MCAP_NAME",
     "RRD_NAME",
     "STEP_TOPIC",
@@ -149,15 +151,45 @@ class RunRecorder:
         t_s: float,
         samples: Any,
         rate_hz: float,
+        unit: str = "a.u.",
     ) -> None:
-        """Record a stretch of the sensed LFP (what the device's front end recorded) in the
-        Rerun view, sent in columns; ``t_s`` is the first sample's time in the episode. The
-        MCAP log keeps the per-period values; without a Rerun view this does nothing."""
+        """Record a stretch of the sensed LFP (what the device's front end recorded):
+        ``samples`` (k,) or (k, channels) at ``rate_hz`` from ``t_s``, the first sample's time
+        in the episode, in ``unit`` (``V``, ``mV``, ``uV``; ``a.u.`` for a model's own units).
+
+        The runner calls it once per control period, after :meth:`log_step` of the same
+        period; the MCAP message (``/lfp``) carries the index of the step last logged for the
+        same controller, patient and episode, and ``t_s`` places its samples on the episode's
+        clock (how an export lays the LFP beside the steps). Rerun gets it in columns."""
+        rate = float(rate_hz)
+        if not (rate > 0 and np.isfinite(rate)):
+            raise ValueError(f"rate_hz: {rate_hz!r} is not a finite number > 0")
+        x = np.asarray(samples, dtype=float)
+        if x.ndim == 1:
+            x = x[:, None]
+        if x.ndim != 2 or x.shape[0] < 1:
+            raise ValueError(f"samples: shape {x.shape} (allowed: (k,) or (k, channels), k >= 1)")
+        key = (str(controller), int(patient), int(episode))
+        t0 = _num(t_s)
+        if t0 is None:
+            raise ValueError(f"t_s: {t_s!r} is not a finite number")
+        m: dict[str, Any] = {
+            "controller": key[0],
+            "patient": key[1],
+            "episode": key[2],
+            "t_s": t0,
+            "rate_hz": rate,
+            "unit": str(unit),
+            "samples": [[_num(v) for v in ch] for ch in x.T.tolist()],
+        }
+        if key in self._step_index:
+            m["step"] = self._step_index[key] - 1
         with self._lock:
             self._check_open()
+            self._mcap.write(LFP_TOPIC, m)
             if self._rerun is not None:
-                self._rerun.add_lfp(controller, patient, episode, t_s, samples, rate_hz)
-                self._dirty = True
+                self._rerun.add_lfp(controller, patient, episode, t_s, x, rate)
+            self._dirty = True
 
     def log_episode(self, controller: str, patient: int, episode: int, summary: dict) -> None:
         """Record the summary of one finished episode."""

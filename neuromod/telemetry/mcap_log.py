@@ -7,6 +7,7 @@ read it without neuromod:
     /step       one message per patient per control period (see STEP_SCHEMA)
     /episode    one summary per finished episode (see EPISODE_SCHEMA)
     /training   one message per learner update (see TRAINING_SCHEMA)
+    /lfp        the sensed LFP of one patient's control period (see LFP_SCHEMA), where logged
 
 Non-finite floats (a dropped-out measurement is NaN) are written as JSON ``null``;
 :func:`read_steps` turns them back into NaN.
@@ -36,8 +37,10 @@ from mcap.writer import CompressionType, Writer
 STEP_TOPIC = "/step"
 EPISODE_TOPIC = "/episode"
 TRAINING_TOPIC = "/training"
-FORMAT = "neuromod-telemetry/1"
-"""Written to the file's ``neuromod`` metadata record; bump when a schema changes."""
+LFP_TOPIC = "/lfp"
+FORMAT = "neuromod-telemetry/2"
+"""Written to the file's ``neuromod`` metadata record; bump when a schema changes (2 added
+``/lfp``; a reader of 2 reads 1, which has no LFP)."""
 
 CHUNK_SIZE_BYTES = 64 * 1024
 """Chunks close at this size or at each flush, whichever comes first."""
@@ -154,7 +157,45 @@ TRAINING_SCHEMA: dict[str, Any] = {
     "additionalProperties": True,
 }
 
-SCHEMAS = {STEP_TOPIC: STEP_SCHEMA, EPISODE_TOPIC: EPISODE_SCHEMA, TRAINING_TOPIC: TRAINING_SCHEMA}
+LFP_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "neuromod.Lfp",
+    "description": (
+        "The sensed LFP (the device's front end: noise, artifacts, saturation, NaN in a "
+        "dropout) of one patient over one control period, the input of the step logged "
+        "with the same controller, patient, episode and step."
+    ),
+    "type": "object",
+    "properties": {
+        "controller": {"type": "string"},
+        "patient": {"type": "integer"},
+        "episode": {"type": "integer"},
+        "step": {
+            "type": "integer",
+            "description": "the last /step logged for this controller, patient and episode "
+            "(the runner: the step this period fed); absent where none was",
+        },
+        "t_s": {"type": "number", "description": "the first sample's time in the episode, s"},
+        "rate_hz": {"type": "number", "exclusiveMinimum": 0, "description": "sample rate, Hz"},
+        "unit": {
+            "type": "string",
+            "description": "the samples' unit: V, mV, uV, or a.u. (a model's own units)",
+        },
+        "samples": {
+            "type": "array",
+            "items": {"type": "array", "items": _NUM},
+            "description": "one array per LFP channel, in time order (null: NaN, a dropout)",
+        },
+    },
+    "required": ["controller", "patient", "episode", "t_s", "rate_hz", "unit", "samples"],
+}
+
+SCHEMAS = {
+    STEP_TOPIC: STEP_SCHEMA,
+    EPISODE_TOPIC: EPISODE_SCHEMA,
+    TRAINING_TOPIC: TRAINING_SCHEMA,
+    LFP_TOPIC: LFP_SCHEMA,
+}
 
 
 def to_plain(value: Any) -> Any:
