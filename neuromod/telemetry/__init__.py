@@ -27,6 +27,7 @@ from neuromod.telemetry.mcap_log import (
     TRAINING_TOPIC,
     McapLog,
     is_complete,
+    lfp_samples,
     read_mcap,
     read_mcap_metadata,
     read_steps,
@@ -161,14 +162,7 @@ class RunRecorder:
         period; the MCAP message (``/lfp``) carries the index of the step last logged for the
         same controller, patient and episode, and ``t_s`` places its samples on the episode's
         clock (how an export lays the LFP beside the steps). Rerun gets it in columns."""
-        rate = float(rate_hz)
-        if not (rate > 0 and np.isfinite(rate)):
-            raise ValueError(f"rate_hz: {rate_hz!r} is not a finite number > 0")
-        x = np.asarray(samples, dtype=float)
-        if x.ndim == 1:
-            x = x[:, None]
-        if x.ndim != 2 or x.shape[0] < 1:
-            raise ValueError(f"samples: shape {x.shape} (allowed: (k,) or (k, channels), k >= 1)")
+        x, rate = lfp_samples(samples, rate_hz)
         key = (str(controller), int(patient), int(episode))
         t0 = _num(t_s)
         if t0 is None:

@@ -220,6 +220,20 @@ def to_plain(value: Any) -> Any:
     raise TypeError(f"cannot log a {type(value).__name__} as JSON: {value!r}")
 
 
+def lfp_samples(samples: Any, rate_hz: Any) -> tuple[np.ndarray, float]:
+    """A stretch of LFP as ``(k, channels)`` floats and its rate, checked: ``samples`` (k,)
+    or (k, channels), ``rate_hz`` a finite number > 0 (ValueError naming the argument)."""
+    rate = float(rate_hz)
+    if not (rate > 0 and np.isfinite(rate)):
+        raise ValueError(f"rate_hz: {rate_hz!r} is not a finite number > 0")
+    x = np.asarray(samples, dtype=float)
+    if x.ndim == 1:
+        x = x[:, None]
+    if x.ndim != 2 or x.shape[0] < 1:
+        raise ValueError(f"samples: shape {x.shape} (allowed: (k,) or (k, channels), k >= 1)")
+    return x, rate
+
+
 class McapLog:
     """Writes the three telemetry channels to one MCAP file; not thread-safe on its own."""
 

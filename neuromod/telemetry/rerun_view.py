@@ -49,6 +49,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from neuromod.telemetry.mcap_log import lfp_samples
+
 APPLICATION_ID = "neuromod"
 WEB_VIEWER_PORT = 9090
 GRPC_PORT = 9876
@@ -327,14 +329,7 @@ class RerunView:
         control period or a whole episode at once; NaN (a dropout) is kept. Sent as columns at
         the next :meth:`flush`, on the ``time`` timeline, episodes laid end to end as for the
         steps."""
-        rate = float(rate_hz)
-        if not (rate > 0 and np.isfinite(rate)):
-            raise ValueError(f"rate_hz: {rate_hz!r} is not a finite number > 0")
-        x = np.asarray(samples, dtype=float)
-        if x.ndim == 1:
-            x = x[:, None]
-        if x.ndim != 2:
-            raise ValueError(f"samples: shape {x.shape} (allowed: (k,) or (k, channels))")
+        x, rate = lfp_samples(samples, rate_hz)
         c, p = str(controller), int(patient)
         s = self._lfp.get((c, p))
         if s is None:
