@@ -172,7 +172,16 @@ COLUMNS = (
     ("offline_beta_pct_of_off", "DBS-Gym beta % of off"),
     ("amplitude_pct_of_cdbs", "DBS-Gym energy (summed amplitude) % of cDBS"),
     ("shield_interventions_pct", "shield % of periods"),
+    ("seizure_burden_pct", "seizure burden (% of time)"),
+    ("seizure_burden_reduction_pct", "burden reduction vs off (%)"),
+    ("mean_seizure_duration_s", "mean seizure (s)"),
+    ("seizures_per_hour", "seizures / h"),
+    ("stimulations_per_hour", "stimulations / h"),
+    ("detection_sensitivity", "detection sensitivity"),
+    ("false_detections_per_hour", "false detections / h"),
+    ("detection_latency_s", "detection latency (s)"),
 )
+"""Table columns, where the results have them (the seizure and detection ones: epilepsy)."""
 
 
 def _cell(m: dict[str, Any] | None) -> str:

@@ -19,6 +19,12 @@ Calibration (at construction): the device records ``calibration_s`` of measured 
 LFP under a probing stimulation sequence (amplitude steps held 0.2-2 s, like a clinician's
 titration), identifies its Kalman models from that recording (``neuromod.estimation``) and
 takes its normalisation (the untreated measured level) from the unstimulated parts.
+
+A seizure detector (``detector=``, :mod:`neuromod.detection`) runs on the sensed LFP behind
+the same sensor. Its thresholds come from the calibration recording's unstimulated parts;
+it is blanked (sees NaN) in every period with stimulation on, as a responsive
+neurostimulator's amplifier is during therapy, and its flag and features (relative to their
+thresholds) extend the observation.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import patient_models
+from neuromod.detection import DetectorConfig, SeizureDetector
 from neuromod.estimation import Estimate, Estimator, fit_oscillator, identify_arx
 from safety import StimulationLimits
 
@@ -64,6 +71,11 @@ def probe_sequence(
 class PatientLoop:
     """Patients + estimator + scoring for a batch; see the module docstring."""
 
+    detector: SeizureDetector | None = None
+    """The device's seizure detector (None: none)."""
+    detection = None
+    """Its last :class:`~neuromod.detection.DetectionStep` (None before the first period)."""
+
     def __init__(
         self,
         model: str,
@@ -78,8 +90,11 @@ class PatientLoop:
         scoring: Scoring | None = None,
         calibration_s: float = 40.0,
         model_overrides: dict | None = None,
+        detector: DetectorConfig | dict | None = None,
     ) -> None:
         ids = list(range(n_patients)) if patient_ids is None else list(patient_ids)
+        if isinstance(detector, dict):
+            detector = DetectorConfig(**detector_kwargs(detector))
         kw = dict(model_overrides or {})
         if dt_s is not None:
             kw["dt_s"] = dt_s
@@ -108,9 +123,15 @@ class PatientLoop:
         )
         self.teed_ref = float(self.limits.teed_uj_per_s(ref))
         self.reference_ma = ref
+        self.detector: SeizureDetector | None = None
+        if detector is not None:
+            self.detector = SeizureDetector(
+                detector, self.n, self.patients.lfp_rate_hz, self.patients.dt_s
+            )
         self._calibrate(calibration_s)
         self.applied = np.zeros((self.n, self.limits.n_channels))
         self.estimate: Estimate | None = None
+        self.detection = None
 
     # ---- calibration -------------------------------------------------------------------
     def _calibrate(self, calibration_s: float) -> None:
@@ -168,16 +189,30 @@ class PatientLoop:
         self.estimator = Estimator(
             self.arx, self.oscillator, initial_level=self.level_off, initial_var=self.level_off_var
         )
+        self._calibrate_detector(lfp, off)
         # Scoring side (ground truth, never shown to the controller).
         toff = np.where(off, truth, np.nan)
         self.truth_off = np.nanmean(toff, axis=1)
         soff = np.nanmean(np.where(off, symptom, np.nan), axis=1)
         self.symptom_off = np.where(np.isfinite(soff) & (soff > 0), soff, 1.0)
 
+    def _calibrate_detector(self, lfp: np.ndarray, off: np.ndarray) -> None:
+        """The detector's thresholds from the calibration's sensed LFP ``(n, steps, spp)``
+        in its unstimulated periods ``off`` ``(n, steps)``, as a clinician sets them from
+        baseline recordings; never from the truth."""
+        if self.detector is not None:
+            quiet = off[:, :, None] & np.isfinite(lfp)
+            self.detector.calibrate(np.where(quiet, lfp, np.nan).reshape(self.n, -1))
+
     # ---- the loop ----------------------------------------------------------------------
     @property
     def obs_dim(self) -> int:
-        return 6 + self.limits.n_channels
+        return 6 + self.limits.n_channels + self.detector_obs_dim
+
+    @property
+    def detector_obs_dim(self) -> int:
+        """Observation entries the detector adds: its flag, valid, and each feature."""
+        return 0 if self.detector is None else 2 + len(self.detector.feature_names)
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         """New episode for every patient; the first observation ``(n, obs_dim)``."""
@@ -185,7 +220,23 @@ class PatientLoop:
         self.estimator.reset()
         self.applied = np.zeros((self.n, self.limits.n_channels))
         self.estimate = self.estimator.update(z, self.patients.lfp, self.applied)
+        if self.detector is not None:
+            self.detector.reset()
+            self._detect(self.applied)
         return self.observation()
+
+    def _detect(self, u: np.ndarray) -> None:
+        """Run the detector on this period's sensed LFP, blanked where stimulation was on."""
+        on = np.sum(u, axis=1) > 0
+        lfp = self.patients.lfp
+        self.detection = self.detector.step(np.where(on[:, None], np.nan, lfp))
+        d = self.detection
+        thr = np.stack([self.detector.thresholds[f] for f in self.detector.feature_names], axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rel = d.features / np.where(thr > 0, thr, np.nan)
+        self._det_obs = np.concatenate(
+            [d.detected.astype(float)[:, None], d.valid.astype(float)[:, None], rel], axis=1
+        )
 
     def step(self, applied_ma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
         """Advance one period under the shielded amplitude; ``(obs, reward, cost, info)``."""
@@ -194,6 +245,8 @@ class PatientLoop:
         z = self.patients.step(u)
         self.applied = u
         self.estimate = self.estimator.update(z, self.patients.lfp, u)
+        if self.detector is not None:
+            self._detect(u)
         truth = self.patients.truth
         symptom = truth.symptom if truth.symptom is not None else truth.biomarker[:, 0]
         s = symptom / self.symptom_off
@@ -209,6 +262,11 @@ class PatientLoop:
             "measured": z[:, 0],
             "teed_uj_per_s": self.limits.teed_uj_per_s(u),
         }
+        if "seizure" in truth.extra:  # scoring side (ground truth)
+            info["seizure"] = np.asarray(truth.extra["seizure"], dtype=bool)
+        if self.detection is not None:  # device side
+            info["detected"] = self.detection.detected.copy()
+            info["detection_onset"] = self.detection.onset.copy()
         return self.observation(), reward, cost, info
 
     def observation(self) -> np.ndarray:
@@ -227,6 +285,7 @@ class PatientLoop:
                 np.sin(e.phase)[:, None],
                 self.applied / np.maximum(self.limits.upper_ma, 1e-9),
                 e.used_biomarker.astype(float)[:, None],
+                *([] if self.detector is None else [self._det_obs]),
             ],
             axis=1,
         )
@@ -250,7 +309,19 @@ class PatientLoop:
             *(float(a) / max(float(h), 1e-9) for a, h in zip(self.applied[0], upper, strict=True)),
             1.0 if e.used_biomarker[0] else 0.0,
         ]
+        if self.detector is not None:
+            vals.extend(float(v) for v in self._det_obs[0])
         return np.array([[_bounded(v) for v in vals]], dtype=np.float32)
+
+
+def detector_kwargs(d: dict) -> dict:
+    """A scenario's ``[detector]`` table as :class:`DetectorConfig` arguments (TOML lists
+    become tuples)."""
+    out = dict(d)
+    for key in ("features", "band_hz"):
+        if key in out and isinstance(out[key], list):
+            out[key] = tuple(out[key])
+    return out
 
 
 def _bounded(v: float) -> float:

@@ -50,8 +50,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from neuromod.detection import DetectorConfig, SeizureDetector
 from neuromod.estimation import Estimator, fit_oscillator, identify_arx
-from neuromod.loop import PatientLoop, Scoring
+from neuromod.loop import PatientLoop, Scoring, detector_kwargs
 from patient_models.base import PatientModel, Truth
 from patient_models.features import BandPower
 from safety import StimulationLimits
@@ -204,8 +205,11 @@ class ReplayLoop(PatientLoop):
         calibration_s: float,
         scoring: Scoring | None = None,
         delivered_ma: np.ndarray | None = None,
+        detector: DetectorConfig | None = None,
     ) -> None:
         self.delivered_ma = delivered_ma
+        if detector is not None:
+            self.detector = SeizureDetector(detector, 1, patients.lfp_rate_hz, patients.dt_s)
         self.patients = patients
         self.n = 1
         self.ids = [0]
@@ -264,6 +268,7 @@ class ReplayLoop(PatientLoop):
         self.estimator = Estimator(
             self.arx, self.oscillator, initial_level=self.level_off, initial_var=self.level_off_var
         )
+        self._calibrate_detector(lfp, off)
         # No ground truth: the scoring side's levels are unknown.
         self.truth_off = np.full(1, np.nan)
         self.symptom_off = np.ones(1)
@@ -291,6 +296,8 @@ class ControllerTrace:
     reasons: list[list[str]]
     violations: dict[str, int]
     params: dict[str, Any] = field(default_factory=dict)
+    detected: np.ndarray | None = None
+    """(steps,) bool: the device's seizure-detector flag (with a ``[detector]`` only)."""
 
 
 @dataclass
@@ -388,7 +395,12 @@ def replay(
         n_channels=limits.n_channels,
         lfp_unit="uV" if unit == "V" else unit,
     )
-    loop = ReplayLoop(patient, limits=limits, calibration_s=calib_s, delivered_ma=delivered)
+    detector = None
+    if s.detector is not None:
+        detector = DetectorConfig(**detector_kwargs(s.detector.model_dump()))
+    loop = ReplayLoop(
+        patient, limits=limits, calibration_s=calib_s, delivered_ma=delivered, detector=detector
+    )
     apply_estimator_settings(loop, s)
     patient.start_period = n_cal
     steps = n_periods - n_cal - 1  # the reset consumes the first replayed period
@@ -436,6 +448,7 @@ def replay(
                 distance=np.zeros(steps),
                 reasons=[],
                 violations={},
+                detected=None if loop.detector is None else np.zeros(steps, dtype=bool),
             )
             z_feat = np.empty(steps)
             z_norm = np.empty(steps)
@@ -452,6 +465,8 @@ def replay(
                 tr.distance[t] = float(iv.distance[0])
                 why = [x for x, on in zip(REASONS, iv.reason_flags[0], strict=True) if on]
                 tr.reasons.append(why)
+                if tr.detected is not None:
+                    tr.detected[t] = bool(info["detected"][0])
                 z_feat[t] = float(info["measured"][0])
                 z_norm[t] = z_feat[t] / float(loop.level_off[0])
                 energy = float(limits.teed_uj_per_s(applied)[0]) / teed_cdbs
@@ -470,6 +485,7 @@ def replay(
                     distance_ma=tr.distance[t],
                     fallback=_fallback(int(iv.fallback[0])),
                     reasons=why,
+                    detected=None if tr.detected is None else bool(tr.detected[t]),
                 )
                 recorder.log_lfp(
                     name, 0, 0, t * dt, patient.lfp[0], patient.lfp_rate_hz, patient.lfp_unit
@@ -652,6 +668,14 @@ def _controller_summary(
             reasons[x] = reasons.get(x, 0) + 1
     n_iv = int(tr.intervened.sum())
     durations = [(b - a) * dt for a, b in runs]
+    out: dict[str, Any] = {}
+    if tr.detected is not None:
+        found = stim_on_runs(tr.detected)
+        out["detections"] = {
+            "count": len(found),
+            "onsets_s": [float(t_s[a] - dt) for a, _ in found[:MAX_ONSETS]],
+            "time_pct": float(100.0 * tr.detected.mean()) if steps else 0.0,
+        }
     return {
         "mean_amplitude_ma": float(tr.applied.sum(axis=1).mean()),
         "max_amplitude_ma": float(tr.applied.max()),
@@ -678,7 +702,7 @@ def _controller_summary(
         },
         "n_patients": 1,
         "params": tr.params,
-    }
+    } | out
 
 
 def _write_commands(

@@ -135,6 +135,8 @@ def env_kwargs(s: Scenario, role: str) -> dict[str, Any]:
         ),
         "model_overrides": dict(s.patients.overrides),
     }
+    if s.detector is not None:
+        kw["detector"] = s.detector.model_dump()
     if s.is_outside_model:  # the generic id: model= names it
         kw["model"] = s.patients.model
     if s.patients.scale:
@@ -284,6 +286,9 @@ class _Acc:
     offline_beta: np.ndarray = field(init=False)
     """Sum over episodes of the model's offline beta measure of the episode (where it has one:
     DBS-Gym's evaluation measure for the Kuramoto model)."""
+    stim_onsets: np.ndarray = field(init=False)
+    """Periods in which stimulation came on (above the on-threshold after a period below it,
+    or in an episode's first period): the number of stimulations."""
     violation_kinds: dict[str, int] = field(default_factory=dict)
     reasons: dict[str, np.ndarray] = field(default_factory=dict)
     """Per reason of :data:`safety.wrappers.INPUT_REASONS`: periods per patient it applied."""
@@ -304,6 +309,7 @@ class _Acc:
             "reward",
             "amplitude",
             "offline_beta",
+            "stim_onsets",
         ):
             setattr(self, name, z.copy())
         self.costs = np.zeros((self.n, self.k))
@@ -407,6 +413,7 @@ class NeuromodEvaluator:
         offline = getattr(self.loop.patients, "offline_beta", None)
         reference = label == REFERENCE and self.off is None
         trace: list[np.ndarray] = []  # the reference's true biomarker, every period
+        events: dict[str, list[np.ndarray]] = {}
         for ep in range(episodes):
             before = acc.copy()
             obs, _ = self.env.reset(seed=EVAL_SEED_BASE + ep)
@@ -416,6 +423,9 @@ class NeuromodEvaluator:
                 p for p in range(min(s.outputs.log_patients, n)) if ep < s.outputs.log_episodes
             ]
             lfp: list[np.ndarray] = []  # the episode's clean LFP, for the offline measure
+            was_on = np.zeros(n, dtype=bool)
+            seizure_ep: list[np.ndarray] = []  # ground truth, where the model has seizures
+            onset_ep: list[np.ndarray] = []  # the device's detection onsets, with a detector
             for t in range(steps):
                 proposed = np.asarray(ctrl.act(obs), dtype=float).reshape(n, -1)
                 obs, reward, _, truncated, info = self.env.step(proposed)
@@ -431,7 +441,14 @@ class NeuromodEvaluator:
                 acc.biomarker_norm += bm
                 acc.symptom += np.asarray(info["symptom_norm"], float)
                 acc.teed += np.asarray(info["teed_uj_per_s"], float)
-                acc.stim_on += np.any(applied > self.stim_on_ma, axis=1)
+                on = np.any(applied > self.stim_on_ma, axis=1)
+                acc.stim_on += on
+                acc.stim_onsets += on & ~was_on
+                was_on = on
+                if "seizure" in info:
+                    seizure_ep.append(np.asarray(info["seizure"], bool))
+                if "detection_onset" in info:
+                    onset_ep.append(np.asarray(info["detection_onset"], bool))
                 acc.costs += np.asarray(info["cost"], float)
                 acc.reward += np.asarray(reward, float)
                 acc.amplitude += applied.sum(axis=1)
@@ -480,6 +497,7 @@ class NeuromodEvaluator:
                             reasons=None
                             if why is None
                             else [r for r, on in zip(INPUT_REASONS, why[p], strict=True) if on],
+                            detected=bool(info["detected"][p]) if "detected" in info else None,
                         )
                         if s.outputs.log_lfp:
                             self.recorder.log_lfp(
@@ -494,6 +512,10 @@ class NeuromodEvaluator:
                 self.progress.advance(key, n)
             if offline is not None and lfp:
                 acc.offline_beta += offline(np.concatenate(lfp, axis=1))
+            for name, trace_ep in (("seizure", seizure_ep), ("detection_onset", onset_ep)):
+                if trace_ep:  # episodes end to end, one period between them (no run spans two)
+                    sep = np.zeros((n, 1), dtype=bool)
+                    events.setdefault(name, []).extend([np.stack(trace_ep, axis=1), sep])
             one = acc.minus(before)
             ep_bm[ep] = one.biomarker / one.steps
             for p in range(n):
@@ -503,6 +525,8 @@ class NeuromodEvaluator:
         self.progress.finish(key)
         params = ctrl.params() if hasattr(ctrl, "params") else {}
         ev = Evaluation(label, acc, params, ep_values)
+        for name, parts in events.items():
+            ev.extra[name] = np.concatenate(parts, axis=1)
         if reference:
             self.off = ev
             self.off_episode_bm = ep_bm
@@ -546,6 +570,9 @@ class NeuromodEvaluator:
         if off is not None and np.any(off.offline_beta > 0):
             m["offline_beta_pct_of_off"] = mean_ci95(_pct(a.offline_beta, off.offline_beta))
         m["stimulation_time_pct"] = mean_ci95(100.0 * a.stim_on / st)
+        hours = st * self.dt_s / 3600.0
+        m["stimulations_per_hour"] = mean_ci95(a.stim_onsets / hours)
+        m.update(self._seizure_metrics(ev, st))
         m["time_in_window_pct"] = mean_ci95(100.0 * a.in_window / st)
         for j, c in enumerate(self.cost_names):
             m[c] = mean_ci95(a.costs[:, j] / st)
@@ -584,6 +611,39 @@ class NeuromodEvaluator:
             "stimulation_time_pct": (100.0 * a.stim_on / st).tolist(),
         }
         return m
+
+    def _seizure_metrics(self, ev: Evaluation, st: int) -> dict[str, Any]:
+        """Seizure burden, rate and duration (ground truth, where the model has seizures),
+        and the detector's quality against that truth (with a detector)."""
+        seizure = ev.extra.get("seizure")
+        if seizure is None:
+            return {}
+        starts = seizure & ~np.concatenate([np.zeros((self.n, 1), bool), seizure[:, :-1]], 1)
+        n_seiz = starts.sum(axis=1).astype(float)
+        periods = seizure.sum(axis=1).astype(float)
+        hours = st * self.dt_s / 3600.0
+        burden = 100.0 * periods / st
+        out: dict[str, Any] = {
+            "seizure_burden_pct": mean_ci95(burden),
+            "seizures_per_hour": mean_ci95(n_seiz / hours),
+            "mean_seizure_duration_s": mean_ci95(
+                np.where(n_seiz > 0, periods * self.dt_s / np.maximum(n_seiz, 1), np.nan)
+            ),
+        }
+        off = self.off.extra.get("seizure") if self.off is not None else None
+        if off is not None:
+            off_burden = 100.0 * off.sum(axis=1) / max(self.off.acc.steps, 1)
+            out["seizure_burden_reduction_pct"] = mean_ci95(100.0 - _pct(burden, off_burden))
+        onsets = ev.extra.get("detection_onset")
+        if onsets is not None:
+            from neuromod.detection import detection_quality, quality_summary
+
+            q = quality_summary(detection_quality(onsets, seizure, self.dt_s))
+            out["detection_sensitivity"] = q["sensitivity"]
+            out["false_detections_per_hour"] = q["false_per_hour"]
+            out["detection_latency_s"] = q["latency_s"]
+            out["detection_counts"] = {k: q[k] for k in ("n_seizures", "n_detected", "n_false")}
+        return out
 
 
 def _pct(x: np.ndarray, ref: np.ndarray) -> np.ndarray:

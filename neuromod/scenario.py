@@ -42,6 +42,7 @@ from neuromod.controllers.baselines import (
     DualThresholdParams,
     OffParams,
     PIParams,
+    ResponsiveParams,
     SingleThresholdParams,
 )
 
@@ -66,7 +67,10 @@ HELD_OUT_SEED_OFFSET = 1_000_000
 """Held-out patients are drawn with seed ``seed + HELD_OUT_SEED_OFFSET`` (training: ``seed``);
 patient ``k`` of seed ``s`` comes from ``default_rng([s, k])``, so the two cohorts differ."""
 
-BASELINE_NAMES = ("off", "cdbs", "single_threshold", "dual_threshold", "pi")
+BASELINE_NAMES = ("off", "cdbs", "single_threshold", "dual_threshold", "pi", "responsive")
+DETECTOR_BASELINES = ("responsive",)
+"""Baselines that act on the seizure detector's flag: only with a ``[detector]``, and then
+compared by default."""
 LEARNED = "learned"
 NEUROMOD_BUDGETS = {"energy": 0.5, "side_effect": 0.02, "over_suppression": 0.05}
 """Default budgets (per-step averages) of the neuromodulation cost channels."""
@@ -164,6 +168,41 @@ class Estimator(_Strict):
     """Innovation gate: a measurement beyond this chi-square(1) quantile is rejected."""
     max_rejections: int = Field(5, ge=1, le=100_000)
     """Consecutive rejections after which the filter accepts again (covariance inflated)."""
+
+
+class Detector(_Strict):
+    """The device's seizure detector on the sensed LFP (``neuromod.detection``; present:
+    on). Its thresholds come from the calibration's unstimulated parts."""
+
+    window_s: float = Field(0.256, ge=0.02, le=4.0)
+    """Analysis window, s."""
+    features: list[Literal["line_length", "area", "band_power"]] = Field(
+        ["line_length", "area", "band_power"], min_length=1, max_length=3
+    )
+    """Features compared with their thresholds."""
+    band_hz: list[float] = Field([8.0, 20.0], min_length=2, max_length=2)
+    """[low, high] of the band-power feature's band-pass, Hz (below the LFP's Nyquist)."""
+    threshold_k: float = Field(4.0, gt=0.0, le=100.0)
+    """Threshold = calibration median + k robust standard deviations, per patient and feature."""
+    rule: Literal["any", "all"] = "any"
+    """A window is positive when any (or all) of the features exceed their thresholds."""
+    consecutive: int = Field(2, ge=1, le=50)
+    """Positive windows in a row before a detection."""
+
+    @field_validator("features")
+    @classmethod
+    def _distinct(cls, v: list[str]) -> list[str]:
+        if len(set(v)) != len(v):
+            raise ValueError(f"{v!r} is not allowed (allowed: each feature at most once)")
+        return v
+
+    @field_validator("band_hz")
+    @classmethod
+    def _band(cls, v: list[float]) -> list[float]:
+        lo, hi = v
+        if not (0.0 < lo < hi) or not math.isfinite(hi):
+            raise ValueError(f"{v!r} is not allowed (allowed: [low, high] with 0 < low < high)")
+        return v
 
 
 class Objective(_Strict):
@@ -265,6 +304,7 @@ class Baselines(_Strict):
     single_threshold: SingleThresholdParams = SingleThresholdParams()
     dual_threshold: DualThresholdParams = DualThresholdParams()
     pi: PIParams = PIParams()
+    responsive: ResponsiveParams = ResponsiveParams()
 
 
 class Outputs(_Strict):
@@ -305,6 +345,8 @@ class Scenario(_Strict):
     patients: Patients
     sensor: Sensor = Sensor()
     estimator: Estimator = Estimator()
+    detector: Detector | None = None
+    """The device's seizure detector (``[detector]``; absent: none)."""
     limits: dict[str, Any] = Field(default_factory=dict)
     """``safety.StimulationLimits`` fields (docs/safety.md); validated by that class."""
     objective: Objective = Objective()
@@ -362,7 +404,10 @@ class Scenario(_Strict):
         if self.compare.controllers is not None:
             return list(self.compare.controllers)
         learned = [LEARNED] if (self.has_learner or self.compare.checkpoint) else []
-        return learned if self.is_walker else [*BASELINE_NAMES, *learned]
+        if self.is_walker:
+            return learned
+        names = [b for b in BASELINE_NAMES if self.detector or b not in DETECTOR_BASELINES]
+        return [*names, *learned]
 
     def resolved(self) -> Scenario:
         """This scenario with every model-dependent default written out."""
@@ -406,7 +451,7 @@ class Scenario(_Strict):
         """The scenario as TOML (None values left out: they mean "the default")."""
         data = self.model_dump(mode="json")
         if self.is_walker:  # sections that do not apply to walkers stay out
-            for sec in ("sensor", "estimator", "limits", "objective", "baselines"):
+            for sec in ("sensor", "estimator", "detector", "limits", "objective", "baselines"):
                 data.pop(sec, None)
         return dumps_toml(data)
 
@@ -575,7 +620,7 @@ def _semantic_problems(s: Scenario, limits: Any) -> list[Problem]:
     walker = s.is_walker
     fields = s.model_fields_set
     if walker:
-        for sec in ("sensor", "estimator", "limits", "objective", "baselines"):
+        for sec in ("sensor", "estimator", "detector", "limits", "objective", "baselines"):
             if sec in fields:
                 out.append(Problem(sec, "does not apply to walker tasks (allowed: leave it out)"))
         for k in ("energy", "side_effect", "over_suppression"):
@@ -607,6 +652,16 @@ def _semantic_problems(s: Scenario, limits: Any) -> list[Problem]:
             )
         out += _overrides_problems(s)
         out += _sensor_problems(s)
+        if s.detector is None:
+            for name in s.compare.controllers or []:
+                if name in DETECTOR_BASELINES:
+                    out.append(
+                        Problem(
+                            "compare.controllers",
+                            f"{name!r} acts on the seizure detector, and the scenario has none "
+                            "(allowed: add a [detector] section)",
+                        )
+                    )
         if limits is not None:
             out += _amplitude_problems(s, limits)
             out += _outside_model_problems(s, limits)

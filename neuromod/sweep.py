@@ -645,12 +645,32 @@ class CohortEvaluator(NeuromodEvaluator):
         ev.teed_cdbs = parts[0]["teed_cdbs"]
         ev.amplitude_cdbs = parts[0]["amplitude_cdbs"]
         ev.cost_names = parts[0]["cost_names"]
-        ev.off = Evaluation(REFERENCE, _concat([p["off"] for p in parts]), parts[0]["off_params"])
+        ev.dt_s = parts[0]["dt_s"]
+        ev.off = Evaluation(
+            REFERENCE,
+            _concat([p["off"] for p in parts]),
+            parts[0]["off_params"],
+            extra=_concat_extra([p.get("off_extra") or {} for p in parts]),
+        )
         evals = [
-            Evaluation(label, _concat([p["evals"][label][0] for p in parts]), params)
-            for label, (_, params) in parts[0]["evals"].items()
+            Evaluation(
+                label,
+                _concat([p["evals"][label][0] for p in parts]),
+                params,
+                extra=_concat_extra([p["evals"][label][2] for p in parts]),
+            )
+            for label, (_, params, _) in parts[0]["evals"].items()
         ]
         return ev, evals
+
+
+def _concat_extra(extras: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per-patient traces of consecutive chunks (seizures, detection onsets: (n, T) each)
+    as one cohort's; a trace is kept only where every chunk has it."""
+    import numpy as np
+
+    keys = set(extras[0]).intersection(*extras[1:]) if extras else set()
+    return {k: np.concatenate([e[k] for e in extras], axis=0) for k in sorted(keys)}
 
 
 def _concat(accs: list[_Acc]) -> _Acc:
@@ -693,7 +713,7 @@ def _chunk_task(task: _ChunkTask) -> dict[str, Any]:
     seconds = {"build": time.perf_counter() - t0}  # the patients, their calibration
     off = ev.evaluate(REFERENCE, make_controller(REFERENCE, None, limits=ev.limits, dt_s=ev.dt_s))
     seconds[REFERENCE] = time.perf_counter() - t0 - sum(seconds.values())
-    evals: dict[str, tuple[_Acc, dict[str, Any]]] = {}
+    evals: dict[str, tuple[_Acc, dict[str, Any], dict[str, Any]]] = {}
     for name in task.controllers:
         if name == REFERENCE:
             continue
@@ -703,7 +723,7 @@ def _chunk_task(task: _ChunkTask) -> dict[str, Any]:
         else:
             p = controller_params(s.resolved(), name)
             done = ev.evaluate(name, make_controller(name, p, limits=ev.limits, dt_s=ev.dt_s))
-        evals[done.name] = (done.acc, done.params)
+        evals[done.name] = (done.acc, done.params, done.extra)
         seconds[done.name] = time.perf_counter() - t1
     return {
         "key": task.key,
@@ -711,8 +731,10 @@ def _chunk_task(task: _ChunkTask) -> dict[str, Any]:
         "n": task.n,
         "off": off.acc,
         "off_params": off.params,
+        "off_extra": off.extra,
         "evals": evals,
         "teed_cdbs": ev.teed_cdbs,
+        "dt_s": ev.dt_s,
         "amplitude_cdbs": ev.amplitude_cdbs,
         "cost_names": ev.cost_names,
         "wall_s": round(time.perf_counter() - t0, 3),

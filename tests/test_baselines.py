@@ -7,6 +7,7 @@ from pydantic import ValidationError
 
 from neuromod.controllers import CONTROLLER_NAMES, Controller, make_controller
 from neuromod.controllers.baselines import RESYNC_TOLERANCE_MA
+from neuromod.scenario import DETECTOR_BASELINES
 from safety import StimulationLimits
 
 DT = 0.02
@@ -44,7 +45,10 @@ def test_every_baseline_follows_the_controller_protocol():
         c = make_controller(name, None, limits=LIM, dt_s=DT)
         assert isinstance(c, Controller) and c.name == name
         c.reset(3)
-        assert c.act(obs([1.0, 0.5, 2.0])).shape == (3, 1)
+        o = obs([1.0, 0.5, 2.0])
+        if name in DETECTOR_BASELINES:  # it reads the detector's entries (flag, valid, 3)
+            o = np.concatenate([o, np.zeros((3, 5), dtype=o.dtype)], axis=1)
+        assert c.act(o).shape == (3, 1)
 
 
 def test_off_is_the_window_minimum_whatever_it_sees():

@@ -33,6 +33,11 @@ Defaults and sources:
   the sensor for ``blanking_s`` after a change of direction.
 - ``pi``: Fleming et al. 2020: e = (y - SP) / SP, u = Kp e + (Kp / Ti) integral(e), Kp = 0.23,
   Ti = 0.2 s, 20 ms period, output 0-3 mA, with anti-windup.
+- ``responsive``: responsive neurostimulation (the NeuroPace RNS System; Sun & Morrell 2014,
+  Expert Rev Med Devices 11:563): a burst when the device's seizure detector
+  (``neuromod.detection``, the scenario's ``[detector]``) fires, then a refractory time, and a
+  daily cap on the number of bursts. RNS bursts are programmable from tens of milliseconds
+  to seconds; the 1 s default suits the Epileptor's compressed seizures (docs/detection.md).
 """
 
 from __future__ import annotations
@@ -140,12 +145,28 @@ class PIParams(_Params):
     _omax = field_validator("output_max_ma")(lambda v, info: _at_least(v, info, "output_min_ma"))
 
 
+class ResponsiveParams(_Params):
+    """Responsive stimulation (RNS style): a burst when the device's seizure detector fires.
+
+    Needs the scenario's ``[detector]`` (the observation then carries the detection flag)."""
+
+    amplitude_ma: float = Field(2.0, ge=0.0, le=20.0)
+    """Burst amplitude, mA."""
+    burst_s: float = Field(1.0, gt=0.0, le=60.0)
+    """Burst length, s (time at ``amplitude_ma``; the ramps are the stimulator's)."""
+    refractory_s: float = Field(2.0, ge=0.0, le=3600.0)
+    """After a burst ends no new burst starts for this long, s."""
+    max_per_day: int = Field(2000, ge=1, le=1_000_000)
+    """At most this many bursts per 24 h of device time (counted from the episode's start)."""
+
+
 PARAMS: dict[str, type[_Params]] = {
     "off": OffParams,
     "cdbs": CdbsParams,
     "single_threshold": SingleThresholdParams,
     "dual_threshold": DualThresholdParams,
     "pi": PIParams,
+    "responsive": ResponsiveParams,
 }
 """Each baseline's name and its parameter model."""
 
@@ -373,12 +394,89 @@ class PIControl(_Baseline):
         return d
 
 
+DETECTED_OBS = 6
+"""Where the detection flag sits in the observation: ``obs[:, DETECTED_OBS + C]`` (after the
+applied amplitudes and the estimator's used flag; present only with a ``[detector]``)."""
+DAY_S = 86_400.0
+
+
+class Responsive(_Baseline):
+    """Responsive stimulation: a burst of ``amplitude_ma`` for ``burst_s`` when the detector
+    reports a detection, then ``refractory_s`` without a new burst, at most ``max_per_day``
+    bursts per day.
+
+    The detection flag is the device's (``obs[:, 6 + C]``, :data:`DETECTED_OBS`), never the
+    ground truth. A burst starts on any period the flag is up outside a burst and its
+    refractory time, while the day's count is under the cap; the amplitude ramps at the
+    stimulator's limits (the shield's rate), up at the start and down at the end. The count
+    of bursts restarts with each episode (an episode is shorter than a day).
+    """
+
+    name = "responsive"
+
+    def __init__(self, limits: StimulationLimits, dt_s: float, p: ResponsiveParams) -> None:
+        super().__init__(limits, dt_s)
+        self.p = p
+        self.amplitude_ma = float(p.amplitude_ma)
+        self.burst_periods = max(1, int(round(p.burst_s / self.dt_s)))
+        self.refractory_periods = int(round(p.refractory_s / self.dt_s))
+        self.max_per_day = int(p.max_per_day)
+        self.up = _rate(None, limits.ramp_up)
+        self.down = _rate(None, limits.ramp_down)
+
+    def _reset_state(self, n_envs: int) -> None:
+        self.remaining = np.zeros(n_envs, dtype=int)  # periods left in the burst
+        self.refractory = np.zeros(n_envs, dtype=int)  # periods left before a new burst
+        self.t = 0  # periods since the episode began
+        self.bursts: list[list[int]] = [[] for _ in range(n_envs)]  # start periods, last day
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        _, u = self._read(obs)
+        o = np.asarray(obs, dtype=np.float64)
+        i = DETECTED_OBS + self.n_channels
+        if o.shape[1] <= i:
+            raise ValueError(
+                "responsive needs the device's seizure detector: add a [detector] section to "
+                f"the scenario (obs has {o.shape[1]} entries, no detection flag at {i})"
+            )
+        detected = o[:, i] > 0.5
+        # A period has passed: a burst whose last period it was ends, its refractory begins.
+        if self.t > 0:
+            ended = self.remaining == 1
+            self.remaining = np.maximum(self.remaining - 1, 0)
+            self.refractory = np.where(
+                ended, self.refractory_periods, np.maximum(self.refractory - 1, 0)
+            )
+        day = int(round(DAY_S / self.dt_s))
+        for k in np.flatnonzero(detected & (self.remaining == 0) & (self.refractory == 0)):
+            recent = [b for b in self.bursts[k] if self.t - b < day]
+            self.bursts[k] = recent
+            if len(recent) < self.max_per_day:
+                recent.append(self.t)
+                self.remaining[k] = self.burst_periods
+        self.t += 1
+        off = np.broadcast_to(np.asarray(self.limits.lower_ma, dtype=float), u.shape)
+        target = np.where((self.remaining > 0)[:, None], self.amplitude_ma, off)
+        return self._ramp(target, self.up, self.down)
+
+    def burst_counts(self) -> list[int]:
+        """Bursts started per patient in the last day (for tests and summaries)."""
+        return [len(b) for b in self.bursts]
+
+    def params(self) -> dict[str, Any]:
+        d = self.p.model_dump()
+        d["ramp_up_ma_per_s"] = self.up.tolist()
+        d["ramp_down_ma_per_s"] = self.down.tolist()
+        return d
+
+
 BASELINES: dict[str, type[_Baseline]] = {
     "off": Off,
     "cdbs": ContinuousDBS,
     "single_threshold": SingleThreshold,
     "dual_threshold": DualThreshold,
     "pi": PIControl,
+    "responsive": Responsive,
 }
 
 

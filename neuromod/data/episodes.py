@@ -60,6 +60,8 @@ class Episode:
     reasons: tuple[tuple[str, ...], ...]
     """(n,) every reason the command departed from the proposal (empty where the log has
     none, including logs written before the field existed)."""
+    detected: np.ndarray | None = None
+    """(n,) bool: the device's seizure-detector flag (None where the run had no detector)."""
     lfp: np.ndarray | None = None
     """(channels, n * samples_per_period) the sensed LFP, the device's input: period ``k``'s
     samples are columns ``k * spp`` to ``(k + 1) * spp - 1`` (NaN: a dropout). None where the
@@ -80,6 +82,14 @@ class Episode:
     @property
     def key(self) -> tuple[str, int, int]:
         return (self.controller, self.patient, self.episode)
+
+    def detection_runs(self) -> list[tuple[int, int]]:
+        """(first step, steps) of each run of the detector's flag, in order (none: [])."""
+        if self.detected is None or not self.detected.any():
+            return []
+        d = np.concatenate([[False], self.detected, [False]]).astype(int)
+        edges = np.flatnonzero(np.diff(d))
+        return [(int(a), int(b - a)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
 def _nan(v: object) -> float:
@@ -161,6 +171,9 @@ def _episode(
         distance_ma=col("distance_ma"),
         fallback=tuple(m.get("fallback") or None for m in steps),
         reasons=tuple(tuple(str(r) for r in m.get("reasons") or ()) for m in steps),
+        detected=np.array([bool(m.get("detected")) for m in steps])
+        if any("detected" in m for m in steps)
+        else None,
         lfp=lfp,
         lfp_rate_hz=rate,
         lfp_unit=unit,

@@ -66,9 +66,11 @@ PROPOSED = "stimulation_proposed_ch{}"
 APPLIED_DESCRIPTION = "stimulation amplitude applied on channel {} (the shield's output u*), mA"
 PROPOSED_DESCRIPTION = "the controller's proposed amplitude on channel {} (before the shield), mA"
 INTERVENTION = "intervention"
+DETECTION = "detection"
 EVENT_COLUMNS = {
     "trial_type": "'intervention': the safety shield changed the controller's command in this "
-    "control period",
+    "control period; 'detection': the device's seizure detector reported a detection from "
+    "this onset for this duration",
     "fallback": "why the shield fell back to a safe command (n/a: it did not)",
     "reasons": "every reason the command departed from the proposal, ';'-separated "
     "(safety.wrappers.INPUT_REASONS; n/a: none logged)",
@@ -256,22 +258,22 @@ def _write_bids_episode(mne, mne_bids, pd, ep: Episode, bp) -> None:
     if n_lfp:
         rows = [np.asarray(ep.lfp, float) * (1.0 if volts is None else volts), *rows]
     raw = mne.io.RawArray(np.vstack(rows), info, verbose="error")
-    steps = np.flatnonzero(ep.intervened)
+    rows = _events(ep)
     metadata = None
-    if steps.size:
+    if rows:
         raw.set_annotations(
             mne.Annotations(
-                onset=steps * hold / sfreq,
-                duration=np.full(steps.size, hold / sfreq),
-                description=[INTERVENTION] * steps.size,
+                onset=[r[0] * hold / sfreq for r in rows],
+                duration=[r[1] * hold / sfreq for r in rows],
+                description=[r[2] for r in rows],
             )
         )
         metadata = pd.DataFrame(
             {
-                "trial_type": [INTERVENTION] * steps.size,
-                "fallback": [ep.fallback[k] or "n/a" for k in steps],
-                "reasons": [";".join(ep.reasons[k]) or "n/a" for k in steps],
-                "distance_ma": [float(ep.distance_ma[k]) for k in steps],
+                "trial_type": [r[2] for r in rows],
+                "fallback": [r[3] for r in rows],
+                "reasons": [r[4] for r in rows],
+                "distance_ma": [r[5] for r in rows],
             }
         )
     mne_bids.write_raw_bids(
@@ -311,6 +313,27 @@ def _write_bids_episode(mne, mne_bids, pd, ep: Episode, bp) -> None:
         },
         verbose="error",
     )
+
+
+def _events(ep: Episode) -> list[tuple[int, int, str, str, str, float | str]]:
+    """The episode's events, (first step, steps, trial_type, fallback, reasons, distance_ma),
+    in MNE's annotation order (onset, then duration, then as listed): one ``intervention``
+    per period the shield changed the command, one ``detection`` per run of the device's
+    seizure-detector flag (where the run had a detector)."""
+    rows: list[tuple[int, int, str, str, str, float | str]] = [
+        (
+            int(k),
+            1,
+            INTERVENTION,
+            ep.fallback[k] or "n/a",
+            ";".join(ep.reasons[k]) or "n/a",
+            float(ep.distance_ma[k]),
+        )
+        for k in np.flatnonzero(ep.intervened)
+    ]
+    rows += [(a, d, DETECTION, "n/a", "n/a", "n/a") for a, d in ep.detection_runs()]
+    order = sorted(range(len(rows)), key=lambda i: (rows[i][0], rows[i][1], i))
+    return [rows[i] for i in order]
 
 
 def _fix_channels_tsv(bp, channels: list[tuple[str, np.ndarray, str, str]], n_lfp: int) -> None:
@@ -580,8 +603,31 @@ def export_nwb(
         ("distance_ma", "|u* - u|, mA"),
     ):
         inter.add_column(name=col, description=desc)
+    det = TimeIntervals(
+        name="detections",
+        description="runs of control periods in which the device's seizure detector reported "
+        "a detection (runs with a detector only)",
+    )
+    for col, desc in (
+        ("controller", "controller name"),
+        ("patient", "held-out patient id"),
+        ("episode", "evaluation episode index"),
+        ("step", "the run's first step in its episode"),
+        ("n_steps", "the run's control periods"),
+    ):
+        det.add_column(name=col, description=desc)
     j = 0
     for ep in episodes:
+        for a, d in ep.detection_runs():
+            det.add_interval(
+                start_time=(j + a) / rate,
+                stop_time=(j + a + d) / rate,
+                controller=ep.controller,
+                patient=ep.patient,
+                episode=ep.episode,
+                step=a,
+                n_steps=d,
+            )
         table.add_interval(
             start_time=j / rate,
             stop_time=(j + ep.n_steps) / rate,
@@ -605,8 +651,9 @@ def export_nwb(
             )
         j += ep.n_steps
     nwb.add_time_intervals(table)
-    if len(inter) > 0:
-        nwb.add_time_intervals(inter)
+    for intervals in (inter, det):
+        if len(intervals) > 0:  # pynwb cannot write an empty typed table
+            nwb.add_time_intervals(intervals)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         with NWBHDF5IO(str(path), "w") as io:

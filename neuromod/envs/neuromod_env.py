@@ -86,6 +86,7 @@ class NeuromodEnv(gym.Env):
         scoring: Scoring | dict | None = None,
         calibration_s: float = 40.0,
         model_overrides: dict | None = None,
+        detector: dict | None = None,
         action_dtype: str = "float64",
     ) -> None:
         self.loop = PatientLoop(
@@ -100,6 +101,7 @@ class NeuromodEnv(gym.Env):
             scoring=Scoring(**scoring) if isinstance(scoring, dict) else scoring,
             calibration_s=calibration_s,
             model_overrides=model_overrides,
+            detector=detector,
         )
         self.action_space, self.observation_space = _spaces(self.loop, action_dtype)
         self.dt = self.loop.dt_s
@@ -152,6 +154,7 @@ class NeuromodVectorEnv(VectorEnv):
         scoring: Scoring | dict | None = None,
         calibration_s: float = 40.0,
         model_overrides: dict | None = None,
+        detector: dict | None = None,
         action_dtype: str = "float64",
     ) -> None:
         self.loop = PatientLoop(
@@ -166,6 +169,7 @@ class NeuromodVectorEnv(VectorEnv):
             scoring=Scoring(**scoring) if isinstance(scoring, dict) else scoring,
             calibration_s=calibration_s,
             model_overrides=model_overrides,
+            detector=detector,
         )
         self.num_envs = num_envs
         self.single_action_space, self.single_observation_space = _spaces(self.loop, action_dtype)

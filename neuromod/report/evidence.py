@@ -40,6 +40,14 @@ METRICS: tuple[tuple[str, str], ...] = (
     ("hard_limit_violations", "hard-limit violations (count)"),
     ("shield_interventions_pct", "shield interventions (% of periods)"),
     ("shield_mean_distance_ma", "shield mean distance (mA)"),
+    ("stimulations_per_hour", "stimulations per hour"),
+    ("seizure_burden_pct", "seizure burden (% of time)"),
+    ("seizure_burden_reduction_pct", "seizure burden reduction vs off (%)"),
+    ("seizures_per_hour", "seizures per hour"),
+    ("mean_seizure_duration_s", "mean seizure duration (s)"),
+    ("detection_sensitivity", "detection sensitivity"),
+    ("false_detections_per_hour", "false detections per hour"),
+    ("detection_latency_s", "detection latency (s)"),
 )
 """Cohort-table columns in order (cost channels without a budget follow), with headings."""
 

@@ -110,11 +110,13 @@ class RunRecorder:
         fallback: str | None = None,
         lambdas: dict[str, float] | None = None,
         reasons: list[str] | None = None,
+        detected: bool | None = None,
     ) -> None:
         """Record one control period of one patient (amplitudes in mA, one per channel).
 
         ``applied_ma`` is what the patient received; ``reasons`` names every reason the
-        command departed from the proposal or from a ramp (:data:`safety.wrappers.INPUT_REASONS`).
+        command departed from the proposal or from a ramp (:data:`safety.wrappers.INPUT_REASONS`);
+        ``detected`` is the device's seizure-detector flag (runs with a detector only).
         """
         key = (str(controller), int(patient), int(episode))
         m = {
@@ -136,6 +138,8 @@ class RunRecorder:
         }
         if reasons is not None:
             m["reasons"] = [str(r) for r in reasons]
+        if detected is not None:
+            m["detected"] = bool(detected)
         self._step_index[key] = m["step"] + 1
         with self._lock:
             self._check_open()

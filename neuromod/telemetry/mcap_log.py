@@ -80,6 +80,11 @@ STEP_SCHEMA: dict[str, Any] = {
             "description": "every reason the command departed from the proposal or a ramp "
             "(safety.wrappers.INPUT_REASONS); absent in logs written before it existed",
         },
+        "detected": {
+            "type": "boolean",
+            "description": "the device's seizure detector reports a detection (runs with a "
+            "[detector] only; absent otherwise)",
+        },
         "lambdas": {
             "anyOf": [_NUM_MAP, {"type": "null"}],
             "description": "the accountant's multiplier per channel (learners only)",

@@ -8,6 +8,7 @@ Entity paths (``{c}`` the controller, ``{p}`` the patient id):
     /{c}/lambda/patient_{p}       one series per multiplier (learners only)
     /{c}/shield/distance/patient_{p}    distance_ma: |u* - u|, mA
     /{c}/shield/intervened/patient_{p}  intervened: 0/1, a step line on its own axis
+    /{c}/detector/patient_{p}     detected: the seizure detector's flag, 0/1 (with a detector)
     /{c}/lfp/patient_{p}          sensed LFP, one row per sample (``add_lfp``)
     /{c}/events/patient_{p}       text log: fallbacks and finished episodes
     /training/lambda, /training/cost, /training/return
@@ -70,11 +71,13 @@ def has_display() -> bool:
 
 
 def blueprint(
-    controllers: list[str], lfp: set[str] | frozenset[str] = frozenset()
+    controllers: list[str],
+    lfp: set[str] | frozenset[str] = frozenset(),
+    detector: set[str] | frozenset[str] = frozenset(),
 ) -> rrb.Blueprint:
-    """The layout: a tab per controller (biomarker, LFP where logged, stimulation, costs and
-    lambda, the shield's distance and its intervention flag on separate axes, events), and a
-    training tab."""
+    """The layout: a tab per controller (biomarker, LFP where logged, stimulation, the seizure
+    detector's flag where there is one, costs and lambda, the shield's distance and its
+    intervention flag on separate axes, events), and a training tab."""
     tabs = []
     for c in controllers:
         rows: list[Any] = [
@@ -86,10 +89,22 @@ def blueprint(
         if c in lfp:
             rows.append(rrb.TimeSeriesView(origin=f"/{c}/lfp", name=f"{c}: sensed LFP"))
             shares.append(3)
-        rows += [
+        rows.append(
             rrb.TimeSeriesView(
                 origin=f"/{c}/stimulation", name=f"{c}: stimulation proposed / applied (mA)"
-            ),
+            )
+        )
+        shares.append(3)
+        if c in detector:
+            rows.append(
+                rrb.TimeSeriesView(
+                    origin=f"/{c}/detector",
+                    name=f"{c}: seizure detector (0/1)",
+                    axis_y=rrb.ScalarAxis(range=(-0.05, 1.05)),
+                )
+            )
+            shares.append(1)
+        rows += [
             rrb.Horizontal(
                 rrb.TimeSeriesView(origin=f"/{c}/cost", name=f"{c}: costs"),
                 rrb.TimeSeriesView(origin=f"/{c}/lambda", name=f"{c}: lambda"),
@@ -106,7 +121,7 @@ def blueprint(
             ),
             rrb.TextLogView(origin=f"/{c}/events", name=f"{c}: events"),
         ]
-        shares += [3, 2, 2, 1]
+        shares += [2, 2, 1]
         tabs.append(rrb.Vertical(*rows, row_shares=shares, name=c))
     tabs.append(
         rrb.Vertical(
@@ -120,7 +135,15 @@ def blueprint(
 
 
 # The per-step series, each an entity under /{controller}/.../patient_{p}.
-_SERIES = ("biomarker", "stimulation", "cost", "lambda", "shield/distance", "shield/intervened")
+_SERIES = (
+    "biomarker",
+    "stimulation",
+    "cost",
+    "lambda",
+    "shield/distance",
+    "shield/intervened",
+    "detector",
+)
 
 
 @dataclass
@@ -140,6 +163,8 @@ class _Stream:
     last_dt: float = 0.0
     rows: dict[str, list] = field(default_factory=dict)
     events: list[tuple[int, float, str, str]] = field(default_factory=list)
+    has_detector: bool = False  # its steps carry the seizure detector's flag
+    detecting: bool = False  # the flag at the last step
 
     def path(self, kind: str) -> str:
         return f"/{self.controller}/{kind}/patient_{self.patient}"
@@ -210,6 +235,7 @@ class RerunView:
         self._streams: dict[tuple[str, int], _Stream] = {}
         self._lfp: dict[tuple[str, int], _Lfp] = {}
         self._lfp_controllers: set[str] = set()
+        self._detector_controllers: set[str] = set()
         self._training_seen: set[str] = set()
 
     # ---- steps ---------------------------------------------------------------------------
@@ -250,6 +276,22 @@ class RerunView:
             r["lambda"].append([np.nan if lam.get(k) is None else lam[k] for k in s.lambda_names])
         r["shield/distance"].append(_floats([m["distance_ma"]], 1))
         r["shield/intervened"].append([float(bool(m["intervened"]))])
+        if "detected" in m:
+            if c not in self._detector_controllers:
+                self._detector_controllers.add(c)
+                self._send_blueprint()
+            if not s.has_detector:
+                s.has_detector = True
+                self.rec.log(
+                    s.path("detector"),
+                    rr.SeriesLines(names=["detected"], interpolation_mode="StepAfter"),
+                    static=True,
+                )
+            on = bool(m["detected"])
+            r["detector"].append([float(on)])
+            if on and not s.detecting:
+                s.events.append((s.step, r["time"][-1], "seizure detected", "INFO"))
+            s.detecting = on
         if m.get("fallback"):
             s.events.append((s.step, r["time"][-1], f"fallback: {m['fallback']}", "WARN"))
         s.step += 1
@@ -310,7 +352,8 @@ class RerunView:
 
     def _send_blueprint(self) -> None:
         self.rec.send_blueprint(
-            blueprint(self._controllers, self._lfp_controllers), make_active=True
+            blueprint(self._controllers, self._lfp_controllers, self._detector_controllers),
+            make_active=True,
         )
 
     # ---- LFP -----------------------------------------------------------------------------
