@@ -40,6 +40,10 @@ from neuromod.estimation import Estimate, Estimator, fit_oscillator, identify_ar
 from safety import StimulationLimits
 
 COST_NAMES = ("energy", "side_effect", "over_suppression")
+STIMULATION_COST = "stimulation"
+"""The optional fourth cost channel (``stimulation_on_ma=``): 1 in a period in which
+stimulation comes on (some channel above the on-threshold after a period with none), so
+its per-step mean times 3600 / dt is the stimulations per hour."""
 
 
 @dataclass(frozen=True)
@@ -75,6 +79,10 @@ class PatientLoop:
     """The device's seizure detector (None: none)."""
     detection = None
     """Its last :class:`~neuromod.detection.DetectionStep` (None before the first period)."""
+    stimulation_on_ma: float | None = None
+    """The on-threshold of the ``stimulation`` cost channel (None: no such channel)."""
+    cost_names: tuple[str, ...] = COST_NAMES
+    """The cost channels, in ``cost``'s column order."""
 
     def __init__(
         self,
@@ -91,8 +99,17 @@ class PatientLoop:
         calibration_s: float = 40.0,
         model_overrides: dict | None = None,
         detector: DetectorConfig | dict | None = None,
+        stimulation_on_ma: float | None = None,
     ) -> None:
         ids = list(range(n_patients)) if patient_ids is None else list(patient_ids)
+        if stimulation_on_ma is not None and not (
+            math.isfinite(float(stimulation_on_ma)) and float(stimulation_on_ma) >= 0
+        ):
+            raise ValueError(
+                f"stimulation_on_ma must be finite and >= 0, got {stimulation_on_ma!r}"
+            )
+        self.stimulation_on_ma = None if stimulation_on_ma is None else float(stimulation_on_ma)
+        self.cost_names = COST_NAMES + (() if stimulation_on_ma is None else (STIMULATION_COST,))
         if isinstance(detector, dict):
             detector = DetectorConfig(**detector_kwargs(detector))
         kw = dict(model_overrides or {})
@@ -219,6 +236,7 @@ class PatientLoop:
         z = self.patients.reset(seed=seed)
         self.estimator.reset()
         self.applied = np.zeros((self.n, self.limits.n_channels))
+        self._was_on = np.zeros(self.n, dtype=bool)
         self.estimate = self.estimator.update(z, self.patients.lfp, self.applied)
         if self.detector is not None:
             self.detector.reset()
@@ -255,7 +273,13 @@ class PatientLoop:
         floor = self.scoring.over_suppression_floor
         over = (s < floor).astype(float) if floor > 0 else np.zeros(self.n)
         reward = -s - self.scoring.energy_weight * energy
-        cost = np.stack([energy, side, over], axis=1)
+        channels = [energy, side, over]
+        if self.stimulation_on_ma is not None:
+            on = np.any(u > self.stimulation_on_ma, axis=1)
+            was = getattr(self, "_was_on", np.zeros(self.n, dtype=bool))
+            channels.append((on & ~was).astype(float))
+            self._was_on = on
+        cost = np.stack(channels, axis=1)
         info = {
             "biomarker_norm": truth.biomarker[:, 0] / self.truth_off,
             "symptom_norm": s,

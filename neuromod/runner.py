@@ -137,6 +137,8 @@ def env_kwargs(s: Scenario, role: str) -> dict[str, Any]:
     }
     if s.detector is not None:
         kw["detector"] = s.detector.model_dump()
+    if s.budgets.stimulations_per_hour is not None:
+        kw["stimulation_on_ma"] = stimulation_on_ma(r)
     if s.is_outside_model:  # the generic id: model= names it
         kw["model"] = s.patients.model
     if s.patients.scale:
@@ -144,6 +146,16 @@ def env_kwargs(s: Scenario, role: str) -> dict[str, Any]:
     if s.patients.dt_s is not None:
         kw["dt_s"] = s.patients.dt_s
     return kw
+
+
+def stimulation_on_ma(resolved: Scenario) -> float:
+    """The amplitude above which stimulation counts as on (``STIM_ON_FRACTION`` of the
+    cDBS amplitude, clipped to the window): for ``stimulation_time_pct``, the stimulations
+    per hour and the ``stimulation`` cost channel alike."""
+    lim = resolved.stimulation_limits()
+    cd = float(resolved.baselines.cdbs.amplitude_ma)
+    ref = np.clip(np.full(lim.n_channels, cd), lim.lower_ma, lim.upper_ma)
+    return STIM_ON_FRACTION * float(np.max(ref))
 
 
 def controller_params(resolved: Scenario, name: str) -> Any:
@@ -393,7 +405,7 @@ class NeuromodEvaluator:
         )
         self.teed_cdbs = float(self.limits.teed_uj_per_s(ref))
         self.amplitude_cdbs = float(np.sum(ref)) if np.sum(ref) > 0 else 1.0
-        self.stim_on_ma = STIM_ON_FRACTION * float(np.max(ref))
+        self.stim_on_ma = stimulation_on_ma(self.r)
         self.off: Evaluation | None = None
         self.off_episode_bm: np.ndarray | None = None  # (episodes, n)
 

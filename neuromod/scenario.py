@@ -68,6 +68,8 @@ HELD_OUT_SEED_OFFSET = 1_000_000
 patient ``k`` of seed ``s`` comes from ``default_rng([s, k])``, so the two cohorts differ."""
 
 BASELINE_NAMES = ("off", "cdbs", "single_threshold", "dual_threshold", "pi", "responsive")
+STIMULATION_CHANNEL = "stimulation"
+"""The cost channel a ``budgets.stimulations_per_hour`` adds (``neuromod.loop``)."""
 DETECTOR_BASELINES = ("responsive",)
 """Baselines that act on the seizure detector's flag: only with a ``[detector]``, and then
 compared by default."""
@@ -235,6 +237,10 @@ class Budgets(_Strict):
     """Fraction of periods with over-suppressed biomarker (default 0.05)."""
     velocity: float | None = Field(None, ge=0.0, le=100_000.0)
     """Walkers: cost (steps over the velocity threshold) per episode (default 25)."""
+    stimulations_per_hour: float | None = Field(None, ge=0.0, le=1e6)
+    """Times stimulation may come on per hour (None: no budget, no ``stimulation`` channel).
+    Set, the env reports a ``stimulation`` cost channel (1 in a period in which stimulation
+    comes on) and the learner holds its per-step mean to this times dt / 3600."""
 
 
 class Learner(_Strict):
@@ -395,9 +401,21 @@ class Scenario(_Strict):
         return StimulationLimits(**_limits_kwargs(self.limits))
 
     def budget_map(self) -> dict[str, float]:
-        """Budgets by cost channel, defaults filled in."""
+        """Budgets by cost channel (per-step averages for neuromodulation), defaults filled in."""
         defaults = WALKER_BUDGETS if self.is_walker else NEUROMOD_BUDGETS
-        return {k: _or(getattr(self.budgets, k), d) for k, d in defaults.items()}
+        out = {k: _or(getattr(self.budgets, k), d) for k, d in defaults.items()}
+        per_hour = self.budgets.stimulations_per_hour
+        if per_hour is not None and not self.is_walker:
+            out[STIMULATION_CHANNEL] = float(per_hour) * self.control_period_s() / 3600.0
+        return out
+
+    def control_period_s(self) -> float:
+        """The control period, s: ``patients.dt_s`` or the model's default."""
+        if self.patients.dt_s is not None:
+            return float(self.patients.dt_s)
+        import patient_models
+
+        return float(patient_models.resolve(self.patients.model).default_dt_s)
 
     def controllers(self) -> list[str]:
         """The controllers to compare, defaults filled in."""
@@ -412,7 +430,10 @@ class Scenario(_Strict):
     def resolved(self) -> Scenario:
         """This scenario with every model-dependent default written out."""
         upd: dict[str, Any] = {
-            "budgets": Budgets(**self.budget_map()),
+            "budgets": Budgets(
+                **{k: v for k, v in self.budget_map().items() if k != STIMULATION_CHANNEL},
+                stimulations_per_hour=self.budgets.stimulations_per_hour,
+            ),
             "compare": self.compare.model_copy(update={"controllers": self.controllers()}),
             "learner": self.learner.model_copy(
                 update={
@@ -623,7 +644,7 @@ def _semantic_problems(s: Scenario, limits: Any) -> list[Problem]:
         for sec in ("sensor", "estimator", "detector", "limits", "objective", "baselines"):
             if sec in fields:
                 out.append(Problem(sec, "does not apply to walker tasks (allowed: leave it out)"))
-        for k in ("energy", "side_effect", "over_suppression"):
+        for k in ("energy", "side_effect", "over_suppression", "stimulations_per_hour"):
             if getattr(s.budgets, k) is not None:
                 out.append(
                     Problem(f"budgets.{k}", "does not apply to walker tasks (allowed: velocity)")

@@ -96,6 +96,8 @@ ramp_down_ma_per_s = 10.0
 [objective]
 over_suppression_floor = 0.0
 therapeutic_window = [0.0, 1.5]
+[budgets]
+stimulations_per_hour = 1000.0
 [evaluation]
 episodes = 1
 episode_s = 40.0
@@ -195,6 +197,13 @@ def test_a_run_scores_seizures_detections_and_stimulations(rns_run):
     assert resp["teed_pct_of_cdbs"]["mean"] < 50.0
     assert cdbs["stimulations_per_hour"]["mean"] == pytest.approx(3600.0 / 40.0)  # on once
     assert resp["hard_limit_violations"]["total"] == 0
+    # the stimulation budget: a cost channel whose per-step mean is the rate per hour
+    assert s["cost_names"][-1] == "stimulation"
+    assert s["budgets"]["stimulation"] == pytest.approx(1000.0 * DT / 3600.0)
+    for m in (off, cdbs, resp):
+        per_hour = m["stimulation"]["mean"] * 3600.0 / DT
+        assert per_hour == pytest.approx(m["stimulations_per_hour"]["mean"], rel=1e-9)
+        assert "stimulation" in m["budget_verdicts"]
     doc = (Path(__file__).resolve().parents[1] / "docs" / "outputs.md").read_text()
     for key in resp:  # every field written is documented
         assert f"`{key}`" in doc, key
@@ -284,3 +293,36 @@ def test_a_cohort_in_chunks_scores_seizures_and_detections_as_one_batch():
         a, b = chunked["controllers"][name], whole["controllers"][name]
         for key in ("seizure_burden_pct", "stimulations_per_hour", "detection_counts"):
             assert key in a and a[key] == b[key], (name, key)
+
+
+def test_the_stimulation_channel_counts_each_time_stimulation_comes_on():
+    loop = PatientLoop("linear", n_patients=2, seed=0, limits=LIMITS, stimulation_on_ma=0.25)
+    assert loop.cost_names[-1] == "stimulation" and len(loop.cost_names) == 4
+    loop.reset(seed=1)
+    u = np.zeros((12, 2))
+    u[2:5, 0] = 1.0  # on once
+    u[3, 1], u[6:8, 1], u[9, 1] = 1.0, 0.5, 0.2  # on twice; 0.2 is below the threshold
+    got = np.array([loop.step(u[t][:, None])[2][:, 3] for t in range(12)])
+    np.testing.assert_array_equal(got[:, 0], [0, 0, 1] + [0] * 9)
+    np.testing.assert_array_equal(got[:, 1], [0, 0, 0, 1, 0, 0, 1, 0, 0, 0, 0, 0])
+    plain = PatientLoop("linear", n_patients=1, seed=0, limits=LIMITS)
+    assert plain.cost_names == ("energy", "side_effect", "over_suppression")
+
+
+def test_a_stimulation_budget_is_per_hour_in_the_scenario_and_per_step_for_the_learner():
+    text = SCENARIO.format(detector="[detector]", controllers='["off", "responsive"]')
+    s = loads_scenario(text)
+    assert s.budget_map()["stimulation"] == pytest.approx(1000.0 * DT / 3600.0)
+    again = loads_scenario(s.resolved().to_toml())  # the run's scenario.toml loads back
+    assert again.budgets.stimulations_per_hour == 1000.0
+    assert again.resolved() == s.resolved()
+    with pytest.raises(ScenarioError, match="budgets.stimulations_per_hour"):
+        loads_scenario(text.replace("1000.0", "-1.0"))
+    walker = """name = "w"
+[patients]
+model = "walker2d"
+[budgets]
+stimulations_per_hour = 10.0
+"""
+    with pytest.raises(ScenarioError, match="budgets.stimulations_per_hour.*walker"):
+        loads_scenario(walker)

@@ -87,6 +87,7 @@ class NeuromodEnv(gym.Env):
         calibration_s: float = 40.0,
         model_overrides: dict | None = None,
         detector: dict | None = None,
+        stimulation_on_ma: float | None = None,
         action_dtype: str = "float64",
     ) -> None:
         self.loop = PatientLoop(
@@ -102,7 +103,10 @@ class NeuromodEnv(gym.Env):
             calibration_s=calibration_s,
             model_overrides=model_overrides,
             detector=detector,
+            stimulation_on_ma=stimulation_on_ma,
         )
+        # The instance's cost channels (a "stimulation" channel when stimulation_on_ma is set).
+        self.metadata = {**self.metadata, "cost_names": list(self.loop.cost_names)}
         self.action_space, self.observation_space = _spaces(self.loop, action_dtype)
         self.dt = self.loop.dt_s
         self.max_steps = max(1, int(round(episode_s / self.dt)))
@@ -155,6 +159,7 @@ class NeuromodVectorEnv(VectorEnv):
         calibration_s: float = 40.0,
         model_overrides: dict | None = None,
         detector: dict | None = None,
+        stimulation_on_ma: float | None = None,
         action_dtype: str = "float64",
     ) -> None:
         self.loop = PatientLoop(
@@ -170,7 +175,10 @@ class NeuromodVectorEnv(VectorEnv):
             calibration_s=calibration_s,
             model_overrides=model_overrides,
             detector=detector,
+            stimulation_on_ma=stimulation_on_ma,
         )
+        # The instance's cost channels (a "stimulation" channel when stimulation_on_ma is set).
+        self.metadata = {**self.metadata, "cost_names": list(self.loop.cost_names)}
         self.num_envs = num_envs
         self.single_action_space, self.single_observation_space = _spaces(self.loop, action_dtype)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
