@@ -44,7 +44,13 @@ def test_every_shipped_scenario_validates_and_its_name_matches_its_file(path):
     assert s.name == path.stem and s.description
     assert s.env_id == ENV_IDS[s.patients.model]
     r = s.resolved()
-    assert set(r.budgets.model_dump(exclude_none=True)) == set(s.budget_map())
+    # every budget the accountant holds is in the resolved scenario (the per-hour
+    # stimulation budget is the per-step "stimulation" channel's)
+    written = {
+        "stimulation" if k == "stimulations_per_hour" else k
+        for k in r.budgets.model_dump(exclude_none=True)
+    }
+    assert written == set(s.budget_map())
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
