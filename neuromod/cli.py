@@ -1090,9 +1090,7 @@ def export_cmd(
     _writable_dir(target, "--out" if out is not None else None)
     try:
         result = export_run(run_dir, fmt, target, overwrite=overwrite)
-    except MissingExtraError as e:
-        fail(str(e))
-    except (EpisodesError, ExportError) as e:
+    except (MissingExtraError, EpisodesError, ExportError) as e:
         fail(str(e))
     n = len(result.episodes)
     what = f"{n} episode{'s' if n != 1 else ''}"

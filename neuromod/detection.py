@@ -282,8 +282,9 @@ class SeizureDetector:
 
 
 # ---- scoring against ground truth (never used by the detector) --------------------------------
-def _runs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Starts and (exclusive) ends of the runs of True in a 1-D bool array."""
+def true_runs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Starts and (exclusive) ends of the runs of True in a 1-D bool array (detections,
+    seizures, stimulation on: every run-finder of neuromod uses this one)."""
     d = np.diff(np.r_[0, x.astype(np.int8), 0])
     return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
 
@@ -329,7 +330,7 @@ def detection_quality(
     for k in ("sensitivity", "latency_s", "interictal_h", "false_per_hour"):
         out[k] = np.full(n, np.nan)
     for p in range(n):
-        starts, ends = _runs(sz[p])
+        starts, ends = true_runs(sz[p])
         owned = np.zeros(t, dtype=bool)
         latencies = []
         for j, (a, b) in enumerate(zip(starts, ends, strict=True)):

@@ -111,7 +111,7 @@ class PatientLoop:
         self.stimulation_on_ma = None if stimulation_on_ma is None else float(stimulation_on_ma)
         self.cost_names = COST_NAMES + (() if stimulation_on_ma is None else (STIMULATION_COST,))
         if isinstance(detector, dict):
-            detector = DetectorConfig(**detector_kwargs(detector))
+            detector = DetectorConfig(**detector)
         kw = dict(model_overrides or {})
         if dt_s is not None:
             kw["dt_s"] = dt_s
@@ -147,8 +147,8 @@ class PatientLoop:
             )
         self._calibrate(calibration_s)
         self.applied = np.zeros((self.n, self.limits.n_channels))
+        self._was_on = np.zeros(self.n, dtype=bool)  # stimulation on last period (the channel)
         self.estimate: Estimate | None = None
-        self.detection = None
 
     # ---- calibration -------------------------------------------------------------------
     def _calibrate(self, calibration_s: float) -> None:
@@ -219,7 +219,9 @@ class PatientLoop:
         baseline recordings; never from the truth."""
         if self.detector is not None:
             quiet = off[:, :, None] & np.isfinite(lfp)
-            self.detector.calibrate(np.where(quiet, lfp, np.nan).reshape(self.n, -1))
+            thr = self.detector.calibrate(np.where(quiet, lfp, np.nan).reshape(self.n, -1))
+            t = np.stack([thr[f] for f in self.detector.feature_names], axis=1)
+            self._det_thresholds = np.where(t > 0, t, np.nan)  # (n, F); the observation's unit
 
     # ---- the loop ----------------------------------------------------------------------
     @property
@@ -249,9 +251,8 @@ class PatientLoop:
         lfp = self.patients.lfp
         self.detection = self.detector.step(np.where(on[:, None], np.nan, lfp))
         d = self.detection
-        thr = np.stack([self.detector.thresholds[f] for f in self.detector.feature_names], axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
-            rel = d.features / np.where(thr > 0, thr, np.nan)
+            rel = d.features / self._det_thresholds
         self._det_obs = np.concatenate(
             [d.detected.astype(float)[:, None], d.valid.astype(float)[:, None], rel], axis=1
         )
@@ -276,8 +277,7 @@ class PatientLoop:
         channels = [energy, side, over]
         if self.stimulation_on_ma is not None:
             on = np.any(u > self.stimulation_on_ma, axis=1)
-            was = getattr(self, "_was_on", np.zeros(self.n, dtype=bool))
-            channels.append((on & ~was).astype(float))
+            channels.append((on & ~self._was_on).astype(float))
             self._was_on = on
         cost = np.stack(channels, axis=1)
         info = {
@@ -336,16 +336,6 @@ class PatientLoop:
         if self.detector is not None:
             vals.extend(float(v) for v in self._det_obs[0])
         return np.array([[_bounded(v) for v in vals]], dtype=np.float32)
-
-
-def detector_kwargs(d: dict) -> dict:
-    """A scenario's ``[detector]`` table as :class:`DetectorConfig` arguments (TOML lists
-    become tuples)."""
-    out = dict(d)
-    for key in ("features", "band_hz"):
-        if key in out and isinstance(out[key], list):
-            out[key] = tuple(out[key])
-    return out
 
 
 def _bounded(v: float) -> float:

@@ -50,9 +50,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from neuromod.detection import DetectorConfig, SeizureDetector
+from neuromod.detection import DetectorConfig, SeizureDetector, true_runs
 from neuromod.estimation import Estimator, fit_oscillator, identify_arx
-from neuromod.loop import PatientLoop, Scoring, detector_kwargs
+from neuromod.loop import PatientLoop, Scoring
 from patient_models.base import PatientModel, Truth
 from patient_models.features import BandPower
 from safety import StimulationLimits
@@ -397,7 +397,7 @@ def replay(
     )
     detector = None
     if s.detector is not None:
-        detector = DetectorConfig(**detector_kwargs(s.detector.model_dump()))
+        detector = DetectorConfig(**s.detector.model_dump())
     loop = ReplayLoop(
         patient, limits=limits, calibration_s=calib_s, delivered_ma=delivered, detector=detector
     )
@@ -643,9 +643,8 @@ def _fallback(code: int) -> str | None:
 
 def stim_on_runs(on: np.ndarray) -> list[tuple[int, int]]:
     """``[(start, stop)]`` step indices of the contiguous True runs of ``on``."""
-    on = np.asarray(on, dtype=bool)
-    d = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
-    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
+    starts, stops = true_runs(np.asarray(on, dtype=bool))
+    return list(zip(starts.tolist(), stops.tolist(), strict=True))
 
 
 def _controller_summary(

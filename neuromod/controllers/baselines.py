@@ -421,6 +421,7 @@ class Responsive(_Baseline):
         self.burst_periods = max(1, int(round(p.burst_s / self.dt_s)))
         self.refractory_periods = int(round(p.refractory_s / self.dt_s))
         self.max_per_day = int(p.max_per_day)
+        self.day_periods = int(round(DAY_S / self.dt_s))
         self.up = _rate(None, limits.ramp_up)
         self.down = _rate(None, limits.ramp_down)
 
@@ -447,9 +448,8 @@ class Responsive(_Baseline):
             self.refractory = np.where(
                 ended, self.refractory_periods, np.maximum(self.refractory - 1, 0)
             )
-        day = int(round(DAY_S / self.dt_s))
         for k in np.flatnonzero(detected & (self.remaining == 0) & (self.refractory == 0)):
-            recent = [b for b in self.bursts[k] if self.t - b < day]
+            recent = [b for b in self.bursts[k] if self.t - b < self.day_periods]
             self.bursts[k] = recent
             if len(recent) < self.max_per_day:
                 recent.append(self.t)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from neuromod.detection import true_runs
 from neuromod.telemetry import LFP_TOPIC, STEP_TOPIC, read_mcap
 
 MCAP_NAME = "episodes.mcap"
@@ -85,11 +86,10 @@ class Episode:
 
     def detection_runs(self) -> list[tuple[int, int]]:
         """(first step, steps) of each run of the detector's flag, in order (none: [])."""
-        if self.detected is None or not self.detected.any():
+        if self.detected is None:
             return []
-        d = np.concatenate([[False], self.detected, [False]]).astype(int)
-        edges = np.flatnonzero(np.diff(d))
-        return [(int(a), int(b - a)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+        starts, stops = true_runs(self.detected)
+        return [(int(a), int(b - a)) for a, b in zip(starts, stops, strict=True)]
 
 
 def _nan(v: object) -> float:

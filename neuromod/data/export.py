@@ -78,6 +78,14 @@ EVENT_COLUMNS = {
 }
 
 
+EPISODE_COLUMNS = (
+    ("controller", "controller name"),
+    ("patient", "held-out patient id"),
+    ("episode", "evaluation episode index"),
+)
+"""The NWB tables' first columns: which episode a row belongs to."""
+
+
 class ExportError(ValueError):
     """An export that cannot be written (one line: what and why)."""
 
@@ -578,44 +586,34 @@ def export_nwb(
                 )
             )
 
-    table = TimeIntervals(
-        name="episodes", description="which span of the timeline is which episode"
-    )
-    for col, desc in (
-        ("controller", "controller name"),
-        ("patient", "held-out patient id"),
-        ("episode", "evaluation episode index"),
+    def intervals(name: str, description: str, *columns: tuple[str, str]) -> TimeIntervals:
+        """A TimeIntervals table whose first columns say which episode a row belongs to."""
+        t = TimeIntervals(name=name, description=description)
+        for col, desc in (*EPISODE_COLUMNS, *columns):
+            t.add_column(name=col, description=desc)
+        return t
+
+    table = intervals(
+        "episodes",
+        "which span of the timeline is which episode",
         ("first_t_s", "the first step's t_s in the run's log, s"),
         ("n_steps", "logged control periods"),
-    ):
-        table.add_column(name=col, description=desc)
-    inter = TimeIntervals(
-        name="interventions",
-        description="control periods in which the safety shield changed the controller's command",
     )
-    for col, desc in (
-        ("controller", "controller name"),
-        ("patient", "held-out patient id"),
-        ("episode", "evaluation episode index"),
+    inter = intervals(
+        "interventions",
+        "control periods in which the safety shield changed the controller's command",
         ("step", "the step's index in its episode"),
         ("fallback", "why the shield fell back ('' where it did not)"),
         ("reasons", "every reason the command departed from the proposal, ';'-separated"),
         ("distance_ma", "|u* - u|, mA"),
-    ):
-        inter.add_column(name=col, description=desc)
-    det = TimeIntervals(
-        name="detections",
-        description="runs of control periods in which the device's seizure detector reported "
-        "a detection (runs with a detector only)",
     )
-    for col, desc in (
-        ("controller", "controller name"),
-        ("patient", "held-out patient id"),
-        ("episode", "evaluation episode index"),
+    det = intervals(
+        "detections",
+        "runs of control periods in which the device's seizure detector reported a detection "
+        "(runs with a detector only)",
         ("step", "the run's first step in its episode"),
         ("n_steps", "the run's control periods"),
-    ):
-        det.add_column(name=col, description=desc)
+    )
     j = 0
     for ep in episodes:
         for a, d in ep.detection_runs():

@@ -206,6 +206,15 @@ def _as_list(value: str | Sequence[str] | None) -> list[str] | None:
     return [value] if isinstance(value, str) else [str(v) for v in value]
 
 
+def _require_channels(
+    wanted: list[str], names: Sequence[str], where: str, found: str, within: str = ""
+) -> None:
+    """A RecordingError naming the first of ``wanted`` not among ``names`` (found: ...)."""
+    missing = [c for c in wanted if c not in names]
+    if missing:
+        raise RecordingError(f"{where}: no channel {missing[0]!r}{within} (found: {found})")
+
+
 def _to_ma(unit: str, where: str, name: str) -> float:
     """The factor from ``unit`` to mA, or a RecordingError naming the channel."""
     u = (unit or "").strip()
@@ -266,9 +275,7 @@ def read_bids(
 
     stim = _as_list(stim_channel)
     if stim is not None:
-        missing = [s for s in stim if s not in names]
-        if missing:
-            raise RecordingError(f"{where}: no channel {missing[0]!r} (found: {found})")
+        _require_channels(stim, names, where, found)
     else:
         stim = [
             n
@@ -279,9 +286,7 @@ def read_bids(
 
     lfp = _as_list(lfp_channels)
     if lfp is not None:
-        missing = [c for c in lfp if c not in names]
-        if missing:
-            raise RecordingError(f"{where}: no channel {missing[0]!r} (found: {found})")
+        _require_channels(lfp, names, where, found)
     else:
         lfp = [n for n, t in zip(names, types, strict=True) if t in LFP_TYPES and n not in stim]
         if not lfp:
@@ -609,11 +614,7 @@ def _from_nwb(pynwb, nwb, where, lfp_series, lfp_channels, stim_channel, require
     pick = list(range(n_ch))
     wanted = _as_list(lfp_channels)
     if wanted is not None:
-        missing = [c for c in wanted if c not in names]
-        if missing:
-            raise RecordingError(
-                f"{where}: no channel {missing[0]!r} in {loc}/{es.name} (found: {_names(names)})"
-            )
+        _require_channels(wanted, names, where, _names(names), f" in {loc}/{es.name}")
         pick = [names.index(c) for c in wanted]
 
     times = _series_times(es, values.shape[1])
