@@ -73,6 +73,11 @@ FRONT_END_BAND_HZ = (1.0, 40.0)
 """The device's ECoG band-pass ahead of the line length (AC coupling and anti-aliasing)."""
 H_MAX = 0.1
 """Largest integration step (model time units); Heun at 0.08 matches a 0.01 reference cycle."""
+STIM_GAIN = 0.0005
+"""Nominal k_stim (per mA of recruited current per model unit): the acute effect on z."""
+CHRONIC_X0_SHIFT = 0.43
+"""Nominal fall of x0 at the full chronic effect (x0 -1.6 -> -2.03; seizures stop below -2.06)."""
+"""Largest integration step (model time units); Heun at 0.08 matches a 0.01 reference cycle."""
 
 
 @patient_models.register
@@ -110,9 +115,16 @@ class Epileptor(PatientModel):
             "sigma2": per_patient(rngs, 0.025, 0.2, v, 0.0, 0.05),
             # Ours: model time units per second; stimulus gain on z (per mA per model unit).
             "time_scale": np.full(len(rngs), 40.0),
-            "stim_gain": per_patient(rngs, 0.06, 0.2, v, 0.02, 0.12),
+            "stim_gain": per_patient(rngs, STIM_GAIN, 0.2, v, STIM_GAIN / 3, 2 * STIM_GAIN),
             "stim_threshold_ma": per_patient(rngs, 1.0, 0.2, v, 0.5, 1.8),
             "stim_saturation_ma": np.full(len(rngs), 5.0),
+            # Ours, calibrated against RNS and ANT-DBS outcomes (docs/patient_models.md): the
+            # chronic effect, a slow fall of the excitability x0 with the stimulation dose.
+            "chronic_x0_shift": per_patient(rngs, CHRONIC_X0_SHIFT, 0.2, v, 0.0, 0.6),
+            "chronic_tau_s": np.full(len(rngs), 40.0),
+            "chronic_dose_window_s": np.full(len(rngs), 10.0),
+            "chronic_half_dose": np.full(len(rngs), 0.01),
+            "chronic_dose_ma": np.full(len(rngs), 0.5),
             "side_effect_threshold_ma": per_patient(rngs, 2.2, 0.3 / 2.2, v, 1.2, 3.5),
         }
         return apply_overrides(params, overrides, len(rngs))
@@ -160,6 +172,8 @@ class Epileptor(PatientModel):
         z0 = 2.95 + 0.9 * u
         self._state = self._rest_state(z0)
         self.lfp_ref_rms = np.full(self.n_patients, REF_RMS)
+        self._dose = np.zeros(self.n_patients)  # recent stimulation dose (0..1)
+        self._plasticity = np.zeros(self.n_patients)  # chronic effect reached (0..1)
         zero = np.zeros(self.n_patients)
         for _ in range(int(round(1.0 / self.dt_s))):  # 1 s to let the noise settle
             self._integrate(zero)
@@ -178,7 +192,9 @@ class Epileptor(PatientModel):
         xi = self.noise.normal("dynamics", (n_steps, 4)) * (sd * np.sqrt(h)[:, None])[:, None]
         dw = np.zeros((n_steps, 6, self.n_patients))
         dw[:, [0, 1, 3, 4], :] = xi.transpose(1, 2, 0)  # no noise on z and g
-        kick = p["stim_gain"] * self.recruitment_ma(stim_ma) if np.any(stim_ma > 0) else None
+        recruited = self.recruitment_ma(stim_ma)
+        kick = p["stim_gain"] * recruited if np.any(recruited > 0) else None
+        self._chronic(recruited)
         s = self._state
         lfp = np.empty((self.n_patients, self.samples_per_period))
         for k in range(n_steps):
@@ -189,6 +205,25 @@ class Epileptor(PatientModel):
                 lfp[:, (k + 1) // self._sub - 1] = s[3] - s[0]
         self._state = s
         return lfp
+
+    def _chronic(self, recruited_ma: np.ndarray) -> None:
+        """Advance the chronic effect by one period and set the excitability it leaves.
+
+        The dose ``d = 1 - exp(-S(I) / I_dose)`` is averaged over the dose window into ``u``;
+        the plasticity ``P`` relaxes with ``chronic_tau_s`` toward the saturating
+        ``u (1 + u50) / (u + u50)``, and the excitability is ``x0 - dx0 P``.
+        """
+        p = self.params
+        dose = 1.0 - np.exp(-recruited_ma / p["chronic_dose_ma"])
+        self._dose += (dose - self._dose) * (self.dt_s / p["chronic_dose_window_s"])
+        half = p["chronic_half_dose"]
+        target = self._dose * (1.0 + half) / (self._dose + half)
+        self._plasticity += (target - self._plasticity) * (self.dt_s / p["chronic_tau_s"])
+        self._c["rsx0"] = self._c["rs"] * self.excitability()
+
+    def excitability(self) -> np.ndarray:
+        """The effective x0 (n,): the patient's own, lowered by the chronic effect reached."""
+        return self.params["x0"] - self.params["chronic_x0_shift"] * self._plasticity
 
     def recruitment_ma(self, amplitude_ma: np.ndarray) -> np.ndarray:
         """S(I) (mA): the effective drive of total amplitude ``I`` (n,), zero below threshold."""
@@ -226,7 +261,12 @@ class Epileptor(PatientModel):
         return BandLimitedLineLength(self.n_patients, self.lfp_rate_hz, FRONT_END_BAND_HZ)
 
     def _truth_extra(self) -> dict[str, np.ndarray]:
-        return {"seizure": self._seizure(), "z": self._state[2].copy()}
+        return {
+            "seizure": self._seizure(),
+            "z": self._state[2].copy(),
+            "plasticity": self._plasticity.copy(),
+            "excitability": self.excitability(),
+        }
 
 
 class BandLimitedLineLength:

@@ -1,4 +1,4 @@
-"""The Epileptor: recurring seizures, responsive stimulation, line length, seeding."""
+"""The Epileptor: recurring seizures, the acute and chronic stimulation effects, line length, seeding."""
 
 from __future__ import annotations
 
@@ -47,11 +47,6 @@ def off():
     return _run(patient_models.make("epileptor", n_patients=N, seed=0), responsive=False)
 
 
-@pytest.fixture(scope="module")
-def responsive():
-    return _run(patient_models.make("epileptor", n_patients=N, seed=0), responsive=True)
-
-
 def test_seizures_recur_and_last_tens_of_seconds_at_default_parameters(off):
     for k, eps in enumerate(_episodes(off["seizure"])):
         onsets = [t for t, _ in eps]
@@ -80,39 +75,81 @@ def test_line_length_rises_during_seizures_in_truth_and_in_the_measurement(off):
     assert np.percentile(off["z"][~sz], 99) < DETECT < np.nanmean(off["z"][early & sz])
 
 
-def test_responsive_stimulation_early_in_a_seizure_shortens_it_and_cuts_the_burden(off, responsive):
+def test_the_acute_effect_shortens_seizures_without_ending_them(off):
+    """Chronic effect off: responsive bursts shorten each seizure, they do not abort it."""
+    acute = _run(patient_models.make("epileptor", n_patients=N, seed=0, chronic_x0_shift=0.0), True)
     dur_off = [np.median([d for _, d in e]) for e in _episodes(off["seizure"])]
-    dur_on = [np.median([d for _, d in e]) for e in _episodes(responsive["seizure"])]
+    dur_on = [np.median([d for _, d in e]) for e in _episodes(acute["seizure"])]
     for k in range(N):
-        assert dur_on[k] < 0.25 * dur_off[k], (k, dur_on, dur_off)
-    burden_off = off["seizure"].mean(axis=0)
-    burden_on = responsive["seizure"].mean(axis=0)
-    assert np.all(burden_on < 0.3 * burden_off), (burden_on, burden_off)
-    # Stimulation is sparse: bursts only where a seizure was detected.
-    assert responsive["amp"].astype(bool).mean() < 0.15
+        assert 0.4 * dur_off[k] < dur_on[k] < 0.9 * dur_off[k], (k, dur_on, dur_off)
     # It came early: each seizure is first stimulated within 2 s of its onset.
-    for k, eps in enumerate(_episodes(responsive["seizure"])):
+    for k, eps in enumerate(_episodes(acute["seizure"])):
         for t, _ in eps:
             i = int(round(t / 0.02))
-            assert responsive["amp"][i : i + 100, k].any(), (k, t)
+            assert acute["amp"][i : i + 100, k].any(), (k, t)
 
 
-def test_responsive_stimulation_shortens_seizures_across_a_varied_cohort():
-    kw = dict(n_patients=4, seed=11, variability=True)
-    a = _run(patient_models.make("epileptor", **kw), responsive=False, n_steps=2000)
-    b = _run(patient_models.make("epileptor", **kw), responsive=True, n_steps=2000)
-    assert np.all(b["seizure"].mean(axis=0) < 0.5 * a["seizure"].mean(axis=0))
+def test_the_chronic_effect_grows_with_time_and_never_abolishes_seizures():
+    """Continuous stimulation: the burden falls over minutes as the excitability x0 falls."""
+    kw = dict(n_patients=6, seed=11, variability=True)
+    n_steps = 12_000  # 240 s
+    m = patient_models.make("epileptor", **kw)
+    a = _run(patient_models.make("epileptor", **kw), responsive=False, n_steps=n_steps)
+    m.reset()
+    plast, seizure = np.zeros((n_steps, 6)), np.zeros((n_steps, 6), dtype=bool)
+    for i in range(n_steps):
+        m.step(2.0)
+        plast[i], seizure[i] = m.truth.extra["plasticity"], m.truth.extra["seizure"]
+    assert np.all(np.diff(plast, axis=0) >= 0) and np.all(plast[-1] > 0.95)
+    tau_steps = int(round(m.params["chronic_tau_s"][0] / m.dt_s))
+    assert np.all(np.abs(plast[tau_steps] - (1 - np.exp(-1))) < 0.15), plast[tau_steps]
+    np.testing.assert_allclose(
+        m.truth.extra["excitability"], m.params["x0"] - m.params["chronic_x0_shift"] * plast[-1]
+    )
+    half = n_steps // 2
+    early = 1.0 - seizure[:3000].mean() / a["seizure"][:3000].mean()  # first minute
+    late = 1.0 - seizure[half:].mean() / a["seizure"][half:].mean()  # last two minutes
+    assert 0.1 < early < late < 0.95, (early, late)
+    assert seizure[half:].mean(axis=0).mean() > 0.03  # the cohort still has seizures
 
 
-def test_stimulation_of_a_resting_patient_changes_nothing():
-    m_off = patient_models.make("epileptor", n_patients=6, seed=2)
-    m_on = patient_models.make("epileptor", n_patients=6, seed=2)
-    m_off.reset(), m_on.reset()
+def test_a_low_duty_cycle_reaches_most_of_the_chronic_effect():
+    """The dose-response saturates: 1 s on in 4 s reaches >= 90 % of continuous plasticity."""
+    m_cont = patient_models.make("epileptor", n_patients=2, seed=5)
+    m_duty = patient_models.make("epileptor", n_patients=2, seed=5)
+    m_cont.reset(), m_duty.reset()
+    for i in range(10_000):
+        m_cont.step(2.0)
+        m_duty.step(2.0 if i % 200 < 50 else 0.0)
+    p_cont, p_duty = m_cont.truth.extra["plasticity"], m_duty.truth.extra["plasticity"]
+    assert np.all(p_duty >= 0.9 * p_cont) and np.all(p_duty < p_cont)
+    # Below the recruitment threshold there is no dose at all.
+    m_sub = patient_models.make("epileptor", n_patients=2, seed=5)
+    m_sub.reset()
+    for _ in range(500):
+        m_sub.step(0.9 * m_sub.params["stim_threshold_ma"][0])
+    np.testing.assert_array_equal(m_sub.truth.extra["plasticity"], [0.0, 0.0])
+
+
+def test_stimulation_of_a_resting_patient_acts_only_through_the_chronic_effect():
+    def pair(**kw):
+        m_off = patient_models.make("epileptor", n_patients=6, seed=2, **kw)
+        m_on = patient_models.make("epileptor", n_patients=6, seed=2, **kw)
+        m_off.reset(), m_on.reset()
+        return m_off, m_on
+
+    m_off, m_on = pair(chronic_x0_shift=0.0)
     rest = m_off.truth.extra["z"] > 3.3  # far from onset: stays on the rest branch for > 1 s
     assert rest.any()
     for _ in range(50):
         m_off.step(0.0), m_on.step(3.0)
         np.testing.assert_array_equal(m_on.truth.lfp[rest], m_off.truth.lfp[rest])
+    m_off, m_on = pair()
+    for _ in range(50):
+        m_off.step(0.0), m_on.step(3.0)
+    assert np.all(m_on.truth.extra["plasticity"] > 0)
+    assert np.all(m_on.truth.extra["excitability"] < m_off.truth.extra["excitability"])
+    assert np.all(np.abs(m_on.truth.lfp[rest] - m_off.truth.lfp[rest]) < 0.05)
 
 
 def test_same_seed_same_trajectory_and_other_seeds_differ():
