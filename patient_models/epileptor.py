@@ -1,4 +1,4 @@
-"""The Epileptor (Jirsa et al. 2014): recurring focal seizures, shortened by responsive stimulation.
+"""The Epileptor (Jirsa et al. 2014): recurring focal seizures, made rarer by stimulation.
 
 Jirsa VK, Stacey WC, Quilichini PP, Ivanov AI, Bernard C (2014) "On the nature of seizure
 dynamics", Brain 137:2210-2230 (model time ``t'``, dimensionless)::
@@ -30,24 +30,26 @@ seizure lasts ~960 units (~24 s) and one seizure cycle ~1940 units (~49 s). Real
 inter-seizure intervals are hours to days; the cycle is compressed so a few simulated minutes
 hold several seizures. ``time_scale`` is a parameter; ``r`` sets the cycle in model units.
 
-Stimulation (our modelling choice, phenomenological): the stimulated tissue acts on z the way
-a neighbouring region does through the permittivity coupling of Proix et al. 2014 (J Neurosci
-34:15009: ``-K sum_j (x1_j - x1_i)`` inside dz_i/dt): as if the focus were coupled, with a
-strength growing with the amplitude, to a population held at ``x1c = -4/3``, the saddle-node
-(the upper edge) of population 1's resting branch. The drive is the recruited current
-``S(I) = I_sat tanh(max(I - I_th, 0) / I_sat)`` of the total amplitude ``I`` (mA): nothing
-below a per-patient threshold ``I_th`` (1 mA nominal), linear above it, saturating at
-``I_sat`` (which also keeps the stiff system stable for any amplitude). The term is
-rectified: on the resting branch x1 < -4/3 it vanishes, so interictal stimulation changes
-nothing; during a seizure (x1 > -0.95) it drives z toward the homoclinic offset, so
-stimulation early in a seizure ends it. A current into population 1 (shifting I_ext1) would
-instead move population 1 along z only while it lasts: in the self-sustained bursting regime
-(x0 = -1.6) z is still past the onset when the pulse ends and the seizure resumes (tried:
-responsive bursts then fragment each seizure into dozens of relapses), so only moving z
-terminates it.
+Stimulation (our modelling choice, phenomenological; calibrated against responsive and
+continuous stimulation outcomes in docs/patient_models.md) has two effects on z.
+*Acute:* the stimulated tissue acts on z the way a neighbouring region does through the
+permittivity coupling of Proix et al. 2014 (J Neurosci 34:15009: ``-K sum_j (x1_j - x1_i)``
+inside dz_i/dt): as if the focus were coupled, with a strength growing with the amplitude,
+to a population held at ``x1c = -4/3``, the saddle-node of population 1's resting branch.
+The drive is the recruited current ``S(I) = I_sat tanh(max(I - I_th, 0) / I_sat)`` of the
+total amplitude ``I`` (mA): nothing below a per-patient threshold ``I_th``, linear above it,
+saturating at ``I_sat``. The term is rectified (it vanishes on the resting branch) and weak:
+during a seizure it speeds the climb of z toward offset, shortening seizures by about a
+fifth under continuous stimulation, never aborting them at once. *Chronic:* the recent dose
+``u`` (the fraction of the last ``chronic_dose_window_s`` stimulated above threshold) drives
+a plasticity ``P`` in [0, 1] with time constant ``chronic_tau_s`` toward the saturating
+``u (1 + u50) / (u + u50)``, and the excitability is ``x0 - chronic_x0_shift * P``: seizures
+come less often and end sooner as therapy goes on, as seizure frequency falls over months
+to years in patients; the time course is compressed with the seizure cycle.
 
 Ground truth: ``truth.extra["seizure"]`` (bool: x1 > ``X1_ICTAL`` at the end of the period;
-the resting branch has x1 < -4/3, the ictal cycle x1 > -0.95), ``truth.extra["z"]``, and
+the resting branch has x1 < -4/3, the ictal cycle x1 > -0.95), ``truth.extra["z"]``,
+``truth.extra["plasticity"]`` (P), ``truth.extra["excitability"]`` (x0 - shift P), and
 ``truth.symptom`` = the seizure indicator (0 or 1; its mean is the seizure burden).
 """
 
@@ -82,14 +84,14 @@ CHRONIC_X0_SHIFT = 0.43
 
 @patient_models.register
 class Epileptor(PatientModel):
-    """Jirsa et al. 2014 Epileptor: recurring seizures; stimulation pushes z toward seizure offset."""
+    """Jirsa et al. 2014 Epileptor: recurring seizures; stimulation shortens them and lowers x0."""
 
     name = "epileptor"
     biomarker_names = ("line_length",)
     biomarker_unit = "LFP units / s"
     description = (
         "Epileptor (Jirsa et al. 2014): recurring seizures; LFP x2 - x1; line-length biomarker; "
-        "stimulation drives the permittivity variable z toward seizure offset"
+        "stimulation shortens seizures (acute) and lowers the excitability x0 (chronic)"
     )
     default_dt_s = 0.02
     default_lfp_rate_hz = 500.0
