@@ -289,12 +289,17 @@ def true_runs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
 
 
+EARLY_S = 2.0
+"""Seconds before a seizure's truth onset in which a detection counts as early, not false."""
+
+
 def detection_quality(
     detected_onsets: np.ndarray,
     seizure: np.ndarray,
     dt_s: float,
     tolerance_s: float = 1.0,
     max_latency_s: float | None = None,
+    early_s: float = EARLY_S,
 ) -> dict[str, np.ndarray]:
     """Event-level detection quality per patient against ground truth.
 
@@ -308,8 +313,9 @@ def detection_quality(
     (a detection there is not false) but it is not counted.
 
     Returns arrays of shape (n_patients,): ``n_seizures``, ``n_detected``, ``sensitivity``
-    (n_detected / n_seizures; NaN with no seizure), ``latency_s`` (median over detected
-    seizures of the first owned detection onset minus the seizure onset; NaN if none),
+    (n_detected / n_seizures; NaN with no seizure), ``n_early`` (detected seizures whose first
+    owned detection came before the onset), ``latency_s`` (median over detected seizures of
+    the first owned detection onset minus the seizure onset, negative if early; NaN if none),
     ``n_false`` (detection onsets in periods no seizure owns), ``interictal_h`` (hours of
     those periods) and ``false_per_hour`` (n_false / interictal_h; NaN if that is 0).
     """
@@ -320,12 +326,20 @@ def detection_quality(
             f"detected_onsets and seizure must have the same shape (n, periods), got "
             f"{det.shape} and {sz.shape}"
         )
-    if not (dt_s > 0 and tolerance_s >= 0 and (max_latency_s is None or max_latency_s >= 0)):
-        raise ValueError("need dt_s > 0, tolerance_s >= 0 and max_latency_s None or >= 0")
+    if not (
+        dt_s > 0
+        and tolerance_s >= 0
+        and early_s >= 0
+        and (max_latency_s is None or max_latency_s >= 0)
+    ):
+        raise ValueError(
+            "need dt_s > 0, tolerance_s >= 0, early_s >= 0 and max_latency_s None or >= 0"
+        )
     n, t = sz.shape
     tol = int(round(tolerance_s / dt_s))
+    early = int(round(early_s / dt_s))
     cap = None if max_latency_s is None else int(round(max_latency_s / dt_s)) + 1
-    keys = ("n_seizures", "n_detected", "n_false")
+    keys = ("n_seizures", "n_detected", "n_early", "n_false")
     out: dict[str, np.ndarray] = {k: np.zeros(n, dtype=int) for k in keys}
     for k in ("sensitivity", "latency_s", "interictal_h", "false_per_hour"):
         out[k] = np.full(n, np.nan)
@@ -333,19 +347,24 @@ def detection_quality(
         starts, ends = true_runs(sz[p])
         owned = np.zeros(t, dtype=bool)
         latencies = []
+        prev_stop = 0
         for j, (a, b) in enumerate(zip(starts, ends, strict=True)):
             stop = min(b + tol, starts[j + 1] if j + 1 < len(starts) else t, t)
             if a == 0:  # onset not observed: excuse it, do not score it
                 owned[a:stop] = True
+                prev_stop = stop
                 continue
-            owned[a:stop] = True
+            first = max(a - early, prev_stop)
+            owned[first:stop] = True
+            prev_stop = stop
             if cap is not None:
                 stop = min(stop, a + cap)
             out["n_seizures"][p] += 1
-            hits = np.flatnonzero(det[p, a:stop])
+            hits = np.flatnonzero(det[p, first:stop])
             if hits.size:
                 out["n_detected"][p] += 1
-                latencies.append(hits[0] * dt_s)
+                out["n_early"][p] += int(first + hits[0] < a)
+                latencies.append((first + hits[0] - a) * dt_s)
         out["n_false"][p] = int(np.sum(det[p] & ~owned))
         hours = float(np.sum(~owned)) * dt_s / 3600.0
         out["interictal_h"][p] = hours
@@ -362,12 +381,12 @@ def quality_summary(quality: dict[str, np.ndarray]) -> dict[str, Any]:
     """Cohort summary of :func:`detection_quality`: for ``sensitivity``, ``false_per_hour``
     and ``latency_s``, the mean across patients with its two-sided Student-t 95 % interval
     (:func:`neuromod.runner.mean_ci95`; patients where the metric is NaN are left out), and
-    the cohort totals of ``n_seizures``, ``n_detected`` and ``n_false``."""
+    the cohort totals of ``n_seizures``, ``n_detected``, ``n_early`` and ``n_false``."""
     from neuromod.runner import mean_ci95  # lazy: keeps this module free of the runner's imports
 
     out: dict[str, Any] = {
         k: mean_ci95(quality[k]) for k in ("sensitivity", "false_per_hour", "latency_s")
     }
-    for k in ("n_seizures", "n_detected", "n_false"):
+    for k in ("n_seizures", "n_detected", "n_early", "n_false"):
         out[k] = int(np.sum(quality[k]))
     return out

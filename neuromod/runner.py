@@ -654,7 +654,8 @@ class NeuromodEvaluator:
             out["detection_sensitivity"] = q["sensitivity"]
             out["false_detections_per_hour"] = q["false_per_hour"]
             out["detection_latency_s"] = q["latency_s"]
-            out["detection_counts"] = {k: q[k] for k in ("n_seizures", "n_detected", "n_false")}
+            counts = ("n_seizures", "n_detected", "n_early", "n_false")
+            out["detection_counts"] = {k: q[k] for k in counts}
         return out
 
 

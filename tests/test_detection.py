@@ -324,7 +324,7 @@ def test_detection_quality_on_hand_made_truth_and_detections():
     np.testing.assert_array_equal(q["n_false"], [3, 0])
     np.testing.assert_allclose(q["sensitivity"], [2 / 3, 1.0])
     np.testing.assert_allclose(q["latency_s"], [np.median([1.0, 20.5]), 0.5])
-    owned0 = 3 * (200 + 10)  # seizure periods plus the tolerance
+    owned0 = 3 * (20 + 200 + 10)  # the 2 s early window, the seizure, the 1 s tolerance
     h0 = (t - owned0) * dt / 3600
     np.testing.assert_allclose(q["interictal_h"][0], h0)
     np.testing.assert_allclose(q["false_per_hour"], [3 / h0, 0.0])
@@ -338,6 +338,35 @@ def test_detection_quality_on_hand_made_truth_and_detections():
     assert s["sensitivity"]["mean"] == pytest.approx(2 / 3)
     lo, hi = s["sensitivity"]["ci95"]
     assert lo < 2 / 3 < hi and s["latency_s"]["n"] == 2
+
+
+def test_a_detection_just_before_the_truth_onset_is_early_not_false():
+    dt = 0.1
+    sz = np.zeros((1, 3000), dtype=bool)
+    sz[0, 1000:1200] = True  # seizure 1: 100-120 s
+    sz[0, 1215:1400] = True  # seizure 2 starts 1.5 s after seizure 1's end
+    sz[0, 2000:2200] = True  # seizure 3
+    det = np.zeros((1, 3000), dtype=bool)
+    det[0, 985] = True  # 1.5 s before seizure 1: early
+    det[0, 1212] = True  # after seizure 1's tolerance, 0.3 s before seizure 2: early
+    det[0, 1970] = True  # 3 s before seizure 3: outside the 2 s window, false
+    q = detection_quality(det, sz, dt, tolerance_s=1.0, early_s=2.0)
+    np.testing.assert_array_equal(q["n_detected"], [2])
+    np.testing.assert_array_equal(q["n_early"], [2])
+    np.testing.assert_array_equal(q["n_false"], [1])
+    np.testing.assert_allclose(q["latency_s"], [np.median([-1.5, -0.3])])
+    # the early window never reaches back into an earlier seizure's periods
+    det2 = np.zeros_like(det)
+    det2[0, 1205] = True  # inside seizure 1's tolerance: belongs to seizure 1, not seizure 2
+    q2 = detection_quality(det2, sz, dt, tolerance_s=1.0, early_s=2.0)
+    assert q2["n_detected"][0] == 1 and q2["n_early"][0] == 0
+    # without the early window the same detections are false and seizures missed
+    q0 = detection_quality(det, sz, dt, tolerance_s=1.0, early_s=0.0)
+    np.testing.assert_array_equal(q0["n_detected"], [0])
+    np.testing.assert_array_equal(q0["n_false"], [3])
+    assert quality_summary(q)["n_early"] == 2
+    with pytest.raises(ValueError, match="early_s"):
+        detection_quality(det, sz, dt, early_s=-1.0)
 
 
 def test_detection_quality_without_seizures_or_detections_is_nan_not_an_error():
