@@ -1031,6 +1031,7 @@ class Run:
             "machine": machine(),
             "cost_names": [],
             "budgets": s.budget_map(),
+            "control_period_s": None if s.is_walker else s.control_period_s(),
             "limits": None if s.is_walker else s.resolved().limits,
             "neuromod_version": versions()["neuromod"],
             "confidence_interval": "95 % Student-t across held-out patients",

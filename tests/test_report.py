@@ -403,3 +403,30 @@ def test_the_shield_section_counts_every_departure_by_its_recorded_reason(tmp_pa
     row = _controller_row(html, "every evaluated period, by reason", "dual_threshold")
     assert "window over ramp-up (limit change): 2" in row and "projection" in row
     assert "held: the env" in row
+
+
+def test_the_stimulation_budget_reads_per_hour_when_the_control_period_is_known(tmp_path, run):
+    """The 'stimulation' channel is stored per step (1 at each onset); the report shows it,
+    and its budget, per hour (x 3600 / dt) when summary.json records the control period."""
+    import shutil
+
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    summary = json.loads((copy / "summary.json").read_text())
+    dt = 0.02
+    per_step = [0.002, 0.003, 0.004]  # 360, 540 and 720 an hour
+    summary["cost_names"] = [*summary["cost_names"], "stimulation"]
+    summary["budgets"]["stimulation"] = 1000.0 * dt / 3600.0
+    for entry in summary["controllers"].values():
+        entry["stimulation"] = mean_ci95(per_step)
+        entry.pop("budget_verdicts", None)
+    (copy / "summary.json").write_text(json.dumps(summary))
+    cell = {b.name: b.detail for b in load_run(copy).controllers["cdbs"].budgets}["stimulation"]
+    assert cell.startswith("0.003 [")  # an older summary: as stored, per step
+    summary["control_period_s"] = dt
+    (copy / "summary.json").write_text(json.dumps(summary))
+    ev = load_run(copy)
+    cell = {b.name: b.detail for b in ev.controllers["cdbs"].budgets}["stimulation"]
+    assert cell.startswith("540 per hour ["), cell  # the per-step 0.003 x 3600 / 0.02
+    html_path, _ = build_report(copy)
+    assert "stimulation ≤ 1000 per hour" in Path(html_path).read_text()

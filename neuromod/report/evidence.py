@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from neuromod.scenario import STIMULATION_CHANNEL
 from neuromod.telemetry import MCAP_NAME, STEP_TOPIC, is_complete, read_mcap
 from safety.audit import count_violations
 from safety.limits import LimitsError, StimulationLimits
@@ -60,10 +61,21 @@ PERCENT_CHANNELS: dict[str, str] = {
 energy is TEED relative to the model's reference continuous DBS, the others indicators."""
 
 
-def channel_unit(channel: str) -> tuple[float, str]:
-    """(scale, unit) the report shows a cost channel in: fractions as %, others as stored."""
+def channel_unit(channel: str, control_period_s: float | None = None) -> tuple[float, str]:
+    """(scale, unit) the report shows a cost channel in: fractions as %, the stimulation
+    channel (1 per stimulation onset, per step) per hour when the control period is known,
+    others as stored."""
     unit = PERCENT_CHANNELS.get(channel)
-    return (100.0, unit) if unit else (1.0, "")
+    if unit:
+        return 100.0, unit
+    if channel == STIMULATION_CHANNEL and control_period_s:
+        return 3600.0 / control_period_s, "per hour"
+    return 1.0, ""
+
+
+def unit_suffix(unit: str) -> str:
+    """What follows a number in a budget cell: " %" for the percentage units, else the unit."""
+    return " %" if unit.startswith("%") else (f" {unit}" if unit else "")
 
 
 AUDIT_LIMITS: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -164,6 +176,8 @@ class RunEvidence:
     neuromod_version: str | None
     cost_names: list[str]
     budget_values: dict[str, float]
+    control_period_s: float | None
+    """The control period (s), for showing per-step channels per hour; None if not recorded."""
     limits: StimulationLimits | None
     limits_error: str | None
     scenario_text: str | None
@@ -525,9 +539,11 @@ def load_run(run_dir: str | Path) -> RunEvidence:
 
     cost_names = [str(c) for c in summary_ok.get("cost_names") or []]
     budget_values = {str(k): float(v) for k, v in (summary_ok.get("budgets") or {}).items()}
+    period = summary_ok.get("control_period_s")
+    control_period_s = float(period) if isinstance(period, (int, float)) and period > 0 else None
     for ev in controllers.values():
         ev.hard_limits = _hard_limit_check(ev, mcap_present)
-        ev.budgets = _budget_checks(ev, budget_values)
+        ev.budgets = _budget_checks(ev, budget_values, control_period_s)
 
     return RunEvidence(
         run_dir=run_dir,
@@ -538,6 +554,7 @@ def load_run(run_dir: str | Path) -> RunEvidence:
         neuromod_version=summary_ok.get("neuromod_version"),
         cost_names=cost_names,
         budget_values=budget_values,
+        control_period_s=control_period_s,
         limits=limits,
         limits_error=limits_error,
         scenario_text=scenario_text,
@@ -583,15 +600,17 @@ def _hard_limit_check(ev: ControllerEvidence, mcap_present: bool) -> Check:
 _VERDICT = {"pass": PASS, "uncertain": UNCERTAIN, "fail": FAIL}
 
 
-def _budget_checks(ev: ControllerEvidence, budgets: dict[str, float]) -> list[Check]:
+def _budget_checks(
+    ev: ControllerEvidence, budgets: dict[str, float], control_period_s: float | None = None
+) -> list[Check]:
     """Each budgeted channel: PASS when the one-sided 95 % upper bound across patients is
     within the budget, UNCERTAIN when only the mean is, FAIL when the mean is over. The
     runner's verdict where it gave one; else judged here on the same rule (and said so)."""
     out = []
     for channel, budget in budgets.items():
         m = ev.metrics.get(channel)
-        k, unit = channel_unit(channel)
-        u = " %" if unit else ""
+        k, unit = channel_unit(channel, control_period_s)
+        u = unit_suffix(unit)
         value = "" if m is None or m.mean is None else f"{k * m.mean:.4g}{u}"
         if m is not None and m.lo is not None and m.hi is not None:
             value += f" [{k * m.lo:.4g}, {k * m.hi:.4g}]"

@@ -115,9 +115,12 @@ def context(ev: RunEvidence, images: dict[str, str], when: str) -> dict[str, Any
             continue
         if ch not in headings and any(ch in c.metrics for c in ctrl):
             metric_keys.append(ch)
-            unit = channel_unit(ch)[1]
+            unit = channel_unit(ch, ev.control_period_s)[1]
             headings[ch] = f"cost: {ch}" + (f" ({unit})" if unit else "")
-    scale = {k: channel_unit(k)[0] if k in ev.cost_names else 1.0 for k in metric_keys}
+    scale = {
+        k: channel_unit(k, ev.control_period_s)[0] if k in ev.cost_names else 1.0
+        for k in metric_keys
+    }
     cohort = [
         {
             "name": c.name,
@@ -176,7 +179,7 @@ def context(ev: RunEvidence, images: dict[str, str], when: str) -> dict[str, Any
     budgets = [{"name": c.name, "cells": c.budgets} for c in ctrl if c.budgets and c.in_summary]
     budget_heads = []
     for ch in budget_channels:
-        k, unit = channel_unit(ch)
+        k, unit = channel_unit(ch, ev.control_period_s)
         budget_heads.append(
             f"{ch} ≤ {fmt(k * ev.budget_values[ch])}" + (f" {unit}" if unit else "")
         )
