@@ -19,7 +19,7 @@ exploration. ``--set PATH=VALUE`` changes the scenario as ``neuromod sweep --set
   upper bound), as ``sweep.json``'s aggregate;
 - ``paired``: per seed, the learned controller against the best clinical controller inside
   every budget, Wilcoxon signed-rank over the held-out patients
-  (:func:`neuromod.sweep_report.paired_comparison`);
+  (:func:`neuromod.sweep.report.paired_comparison`);
 - ``machine``, ``date``, ``commit``, ``settings``, ``wall_s``.
 
 Beside it, ``<scenario>_seeds_curves.json``: every seed's learning curve, one row per update
@@ -117,7 +117,7 @@ def plot_curves(name: str, per_seed: dict[int, list[dict[str, Any]]], path: Path
 def run_scenario(name: str, seeds: list[int], settings: list[str], workers: int | None) -> dict:
     from neuromod.scenario import find_scenario, load_scenario
     from neuromod.sweep import sweep
-    from neuromod.sweep_report import _paired_of, _stats_of
+    from neuromod.sweep.report import _paired_of, _stats_of
 
     src = find_scenario(name)
     s = load_scenario(src)

@@ -29,6 +29,8 @@ from typing import Any
 import numpy as np
 from scipy import signal
 
+from neuromod.stats import mean_ci95
+
 FEATURES = ("line_length", "area", "band_power")
 """The feature names, in the order :class:`DetectionStep.features` columns follow."""
 FEATURE_UNITS = {"line_length": "LFP units / s", "area": "LFP units", "band_power": "LFP units^2"}
@@ -380,10 +382,8 @@ def detection_quality(
 def quality_summary(quality: dict[str, np.ndarray]) -> dict[str, Any]:
     """Cohort summary of :func:`detection_quality`: for ``sensitivity``, ``false_per_hour``
     and ``latency_s``, the mean across patients with its two-sided Student-t 95 % interval
-    (:func:`neuromod.runner.mean_ci95`; patients where the metric is NaN are left out), and
+    (:func:`neuromod.stats.mean_ci95`; patients where the metric is NaN are left out), and
     the cohort totals of ``n_seizures``, ``n_detected``, ``n_early`` and ``n_false``."""
-    from neuromod.runner import mean_ci95  # lazy: keeps this module free of the runner's imports
-
     out: dict[str, Any] = {
         k: mean_ci95(quality[k]) for k in ("sensitivity", "false_per_hour", "latency_s")
     }

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from neuromod.scenario import STIMULATION_CHANNEL
+from neuromod.stats import budget_verdict  # the runner's rule, one place
 from neuromod.telemetry import MCAP_NAME, STEP_TOPIC, is_complete, read_mcap
 from safety.audit import count_violations
 from safety.limits import LimitsError, StimulationLimits
@@ -619,8 +620,6 @@ def _budget_checks(
         if channel in ev.budget_verdicts and ev.budget_verdicts[channel] in _VERDICT:
             status = _VERDICT[ev.budget_verdicts[channel]]
         elif m is not None and m.mean is not None:
-            from neuromod.runner import budget_verdict  # the runner's rule, one place
-
             bound = m.ucb if m.ucb is not None else m.hi
             status = _VERDICT[budget_verdict({"mean": m.mean, "ucb95": bound}, budget)]
             value += " (judged here on the upper bound)"
