@@ -20,12 +20,10 @@ artifacts.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from patient_models.base import NoiseBank
+from patient_models.noise import NoiseBank
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,8 @@
 Read in this order: ``config`` (every hyperparameter), ``trainer`` (the loop, ``train``), ``ppo_lag`` /
 ``a2c_lag`` (each algorithm's update, top to bottom), then the shared parts: ``rollout``
 (storage and collection), ``gae``, ``networks``, ``lagrangian`` (channels, cost units, the
-accountant), ``normalize``, ``checkpoint``, ``env``. TD3-Lag: ``offpolicy`` (its loop),
+accountant), ``normalize``, ``checkpoint``, ``env``, ``runfolder`` (what both loops set up,
+save and return the same way). TD3-Lag: ``offpolicy`` (its loop),
 ``td3_lag`` (its networks and update), ``replay`` (the buffer). ``docs/learner.md`` has the
 equations.
 """
@@ -25,7 +26,8 @@ from neuromod.learn.config import (
     TD3LagConfig,
 )
 from neuromod.learn.gae import gae
-from neuromod.learn.trainer import TRAINING_FIELDS, TrainResult, train
+from neuromod.learn.runfolder import TrainResult
+from neuromod.learn.trainer import TRAINING_FIELDS, train
 
 __all__ = [
     "CONFIGS",

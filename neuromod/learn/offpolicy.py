@@ -45,8 +45,7 @@ from neuromod.learn.lagrangian import episode_costs
 from neuromod.learn.normalize import RunningMeanStd
 from neuromod.learn.replay import ReplayBuffer
 from neuromod.learn.rollout import Collector
-from neuromod.learn.td3_lag import DeterministicActor, QCritics, TD3Nets
-from neuromod.learn.trainer import (
+from neuromod.learn.runfolder import (
     RunFolder,
     TrainResult,
     opened_env,
@@ -55,6 +54,7 @@ from neuromod.learn.trainer import (
     rollout_seed,
     select_device,
 )
+from neuromod.learn.td3_lag import DeterministicActor, QCritics, TD3Nets
 
 
 def train(
