@@ -31,6 +31,8 @@ from typing import Any
 import numpy as np
 from scipy import signal
 
+from neuromod.tomlio import dumps_toml
+
 SUPPORTED_MODELS = ("linear",)
 BETA_SEARCH_HZ = (13.0, 30.0)
 """Where the beta peak is looked for (Welch PSD)."""
@@ -416,8 +418,6 @@ def fit_recording(
 # ---- the fit file ---------------------------------------------------------------------------
 def fit_toml(result: FitResult) -> str:
     """The fit file: ``[patients]`` (model, overrides) a scenario can name, and ``[fit]``."""
-    from neuromod.scenario import dumps_toml
-
     q = result.quality
     lines = [
         f"# A virtual patient of the {result.model} model, fitted by `neuromod fit`.",
