@@ -1,0 +1,232 @@
+"""The commands on recordings: export a run's episodes, replay a recording, fit a virtual
+patient to one."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from neuromod.cli.common import (
+    _check_checkpoint,
+    _check_magic,
+    _field,
+    _load,
+    _remove_created,
+    _run_dir,
+    _writable_dir,
+)
+from neuromod.cli.options import (
+    QuietOpt,
+    RunDirArg,
+    _checkpoint_option,
+    _lfp_channel_option,
+    _out_option,
+    console,
+    fail,
+)
+
+
+def export_cmd(
+    run_dir: RunDirArg,
+    fmt: Annotated[
+        str,
+        typer.Option(
+            "--format",
+            help="bids: an iEEG-BIDS dataset (mne-bids, BrainVision), one recording per "
+            "episode; nwb: one NWB file (pynwb). Needs the data extra.",
+        ),
+    ],
+    out: Annotated[
+        Path | None,
+        _out_option("Output directory (default RUN_DIR/export/<format>)."),
+    ] = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an earlier export there.")
+    ] = False,
+) -> None:
+    """Export the run's logged evaluation episodes (episodes.mcap) as iEEG-BIDS or NWB: the
+    sensed LFP (where logged, the default), the per-period biomarker (measured, estimated,
+    true), the proposed and applied amplitudes and the shield's interventions
+    (docs/data.md)."""
+    from neuromod.data import (
+        FORMATS,
+        EpisodesError,
+        ExportError,
+        MissingExtraError,
+        default_out,
+        export_run,
+    )
+
+    if fmt not in FORMATS:
+        fail(f"--format: {fmt!r} is not allowed (allowed: {', '.join(FORMATS)})")
+    _run_dir(run_dir)
+    mcap = run_dir / "episodes.mcap"
+    if not mcap.exists():
+        fail(
+            f"{mcap}: no such file (allowed: a run directory with its telemetry; the run had "
+            "outputs.mcap = false, or did not get that far)"
+        )
+    _check_magic(mcap, b"\x89MCAP", "an MCAP recording")
+    target = out if out is not None else default_out(run_dir, fmt)
+    _writable_dir(target, "--out" if out is not None else None)
+    try:
+        result = export_run(run_dir, fmt, target, overwrite=overwrite)
+    except (MissingExtraError, EpisodesError, ExportError) as e:
+        fail(str(e))
+    n = len(result.episodes)
+    what = f"{n} episode{'s' if n != 1 else ''}"
+    if fmt == "bids":
+        print(f"wrote {what} as iEEG-BIDS recordings (one per episode)")
+    else:
+        print(f"wrote {what} to one NWB file")
+    print(result.out)
+
+
+def replay_cmd(
+    recording: Annotated[
+        Path,
+        typer.Argument(help="A recorded LFP: an .nwb file, or a BIDS root or a file inside one."),
+    ],
+    scenario: Annotated[
+        str,
+        typer.Option(
+            "--scenario",
+            "-s",
+            help="The scenario whose limits, estimator, compare.controllers and baselines "
+            "the recording is replayed through.",
+        ),
+    ],
+    out: Annotated[
+        Path | None,
+        _out_option("Run directory (default: runs/<scenario>-replay-<timestamp>)."),
+    ] = None,
+    lfp_channel: Annotated[
+        str | None,
+        _lfp_channel_option("The LFP channel to replay (default: the first)."),
+    ] = None,
+    checkpoint: Annotated[
+        Path | None,
+        _checkpoint_option("A learner checkpoint, to replay 'learned' too."),
+    ] = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Replay a recorded LFP through the device side, open loop: what every controller of
+    the scenario would have commanded (docs/replay.md). The outcome under stimulation is NOT
+    observed: the recording does not respond to the commands."""
+    import datetime as _dt
+
+    from neuromod.data import MissingExtraError
+    from neuromod.replay import OUTCOME_NOT_OBSERVED, ReplayError, replay
+
+    s = _load(scenario)
+    if s.is_walker:
+        fail(
+            f"--scenario: {scenario!r} is a walker task ({s.patients.model}); a recording "
+            "replays only through a neuromodulation scenario"
+        )
+    if checkpoint is not None:
+        if "learned" not in s.controllers():
+            fail(
+                "--checkpoint: only with 'learned' in the scenario's compare.controllers "
+                f"(it has: {', '.join(s.controllers())})"
+            )
+        _check_checkpoint(checkpoint, s, "--checkpoint")
+    elif s.compare.checkpoint and "learned" in s.controllers():
+        _check_checkpoint(Path(s.compare.checkpoint), s, _field(scenario, "compare.checkpoint"))
+    if out is None:
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        run_dir = Path("runs") / f"{s.name}-replay-{stamp}"
+    else:
+        run_dir = out
+    created = _writable_dir(run_dir, "--out" if out is not None else None)
+    if not quiet:
+        console.print(f"run directory: {run_dir}")
+    try:
+        result = replay(recording, s, run_dir, lfp_channel=lfp_channel, checkpoint=checkpoint)
+    except (ReplayError, MissingExtraError) as e:
+        _remove_created(created, run_dir)
+        fail(str(e))
+    summary = result.summary
+    if not quiet:
+        t = Table(title=f"replay of {summary['recording']['replayed_channel']} ({s.name})")
+        for c in ["controller", "mean mA", "TEED % cDBS", "stim-on %", "stim-on periods"]:
+            t.add_column(c, no_wrap=c == "controller")
+        for c in ["shield interventions", "violations"]:
+            t.add_column(c)
+        for name, m in summary["controllers"].items():
+            reasons = ", ".join(f"{k} {v}" for k, v in m["shield_reasons"].items())
+            t.add_row(
+                name,
+                f"{m['mean_amplitude_ma']:.2f}",
+                f"{m['teed_pct_of_cdbs']['mean']:.1f}",
+                f"{m['stimulation_time_pct']['mean']:.1f}",
+                str(m["stim_on_periods"]["count"]),
+                f"{m['shield_interventions']['total']}" + (f" ({reasons})" if reasons else ""),
+                str(m["hard_limit_violations"]["total"]),
+            )
+        console.print(t)
+        for name, why in summary["skipped"].items():
+            console.print(f"skipped {name}: {why}")
+        if result.report is not None:
+            console.print(f"report: {result.report[0]}")
+        elif result.report_error:
+            console.print(f"[yellow]report skipped: {result.report_error}[/yellow]")
+    print(f"note: {OUTCOME_NOT_OBSERVED}")
+    print(run_dir)
+
+
+def fit_cmd(
+    recording: Annotated[
+        str, typer.Argument(help="An .nwb file or an iEEG-BIDS recording, with stimulation.")
+    ],
+    out: Annotated[Path, _out_option("The fit file to write (patients/NAME.toml).")],
+    model: Annotated[str, typer.Option("--model", help="The patient model to fit.")] = "linear",
+    lfp_channel: Annotated[
+        str | None, _lfp_channel_option("LFP channel (default: the first).")
+    ] = None,
+    stim_channel: Annotated[
+        str | None,
+        typer.Option("--stim-channel", help="Stimulation amplitude channel (default: by name)."),
+    ] = None,
+    dt: Annotated[float, typer.Option("--dt", help="Control period, s.")] = 0.02,
+    holdout: Annotated[
+        float, typer.Option("--holdout", help="Final fraction held out to measure the fit.")
+    ] = 0.25,
+) -> None:
+    """Fit a virtual patient (linear model) to a recording with stimulation (docs/fit.md)."""
+    from neuromod.data import MissingExtraError
+    from neuromod.fit import HORIZONS_S, fit_recording, write_fit
+
+    if out.is_dir():
+        fail(f"--out: {out}: is a directory (allowed: a .toml file to write)")
+    try:
+        result = fit_recording(
+            recording,
+            model=model,
+            lfp_channel=lfp_channel,
+            stim_channel=stim_channel,
+            dt=dt,
+            holdout=holdout,
+        )
+    except (ValueError, MissingExtraError) as e:
+        fail(str(e))
+    try:
+        path = write_fit(result, out)
+    except OSError as e:
+        fail(f"--out: {out}: cannot be written ({e.strerror})")
+    print(
+        f"fitted {result.model} patient: "
+        + ", ".join(f"{k} = {v:.4g}" for k, v in result.overrides.items())
+    )
+    q = result.quality
+    for name in ["1step"] + [f"{t:g}s" for t in HORIZONS_S]:
+        print(
+            f"held-out RMSE {name:>5}: {q[f'rmse_{name}']:.4f} (persistence "
+            f"{q[f'persistence_{name}']:.4f}, ratio {q[f'ratio_{name}']:.3f})"
+        )
+    for note in result.meta.get("notes", []):
+        print(f"note: {note}")
+    print(path)
