@@ -96,17 +96,26 @@ def _progress(quiet: bool):
     return QuietProgress() if quiet else RichProgress()
 
 
-def _execute(s, out: Path | None, quiet: bool, **kwargs: Any):
-    """Run with progress; user errors exit 2 (leaving no run directory this invocation
-    created), Ctrl-C exits 130 leaving a readable run dir."""
-    from neuromod.controllers import LearnerMissingError
-    from neuromod.runner import RunError, default_run_dir, run
+def _open_run_dir(s, out: Path | None, quiet: bool):
+    """The run directory (``--out`` or the default), whether this invocation created it
+    (checked writable), and the progress display; says where it is unless quiet."""
+    from neuromod.runner import default_run_dir
 
     run_dir = out if out is not None else default_run_dir(s)
     created = _writable_dir(run_dir, "--out" if out is not None else None)
     progress = _progress(quiet)
     if not quiet:
         console.print(f"run directory: {run_dir}")
+    return run_dir, created, progress
+
+
+def _execute(s, out: Path | None, quiet: bool, **kwargs: Any):
+    """Run with progress; user errors exit 2 (leaving no run directory this invocation
+    created), Ctrl-C exits 130 leaving a readable run dir."""
+    from neuromod.controllers import LearnerMissingError
+    from neuromod.runner import RunError, run
+
+    run_dir, created, progress = _open_run_dir(s, out, quiet)
     try:
         if quiet:
             result = run(s, run_dir, progress=progress, **kwargs)
@@ -221,16 +230,12 @@ def train_cmd(
 
     Works for every scenario with a learner, the walker benchmarks included; prints the run
     directory last."""
-    from neuromod.runner import RunError, default_run_dir, train_only
+    from neuromod.runner import RunError, train_only
 
     s = _load(scenario, seed)
     if not s.has_learner:
         fail("learner.algo: 'none' leaves nothing to train (allowed: ppo_lag, a2c_lag)")
-    run_dir = out if out is not None else default_run_dir(s)
-    created = _writable_dir(run_dir, "--out" if out is not None else None)
-    progress = _progress(quiet)
-    if not quiet:
-        console.print(f"run directory: {run_dir}")
+    run_dir, created, progress = _open_run_dir(s, out, quiet)
     try:
         if quiet:
             t = train_only(s, run_dir, progress=progress)

@@ -5,14 +5,8 @@ process pool or on Ray; and controllers evaluated on a large cohort, in chunks.
     result = sweep(s, seeds=[0, 1], settings=["budgets.energy=0.3,0.5"], out_dir="sweeps/q")
     cohort = evaluate_cohort(s, ["dual_threshold", "pi"], n_patients=1000, chunk=125)
 
-The plan. The cross product of ``seeds`` and every ``--set PATH=V1,V2`` is one run each, named
-``seed0__budgets.energy=0.3`` and run by :func:`neuromod.runner.run` into its own directory
-under the sweep directory. A setting's path is a dotted scenario path (``learner.env_steps``,
-``learner.config.actor_lr``, ``limits.ramp_up_ma_per_s``); a value is read as TOML
-(``0.3``, ``true``, ``"text"``, ``[0, 2]``; a bare word is a string; a whole float such as
-``1e5`` becomes the integer 100000 where the field asks for an integer). Every combination is
-validated through the scenario model (and the learner's config) before anything runs; the
-problems raise :class:`SweepError`, one line each.
+The plan (:mod:`~neuromod.sweep.planning`): the cross product of ``seeds`` and every
+``--set PATH=V1,V2``, one run each, every combination validated before anything runs.
 
 Resuming. A run whose ``summary.json`` says ``"complete": true`` and whose ``scenario.toml``
 is the planned one is skipped; any other run directory is cleared and run again. A run that
@@ -26,12 +20,8 @@ to the driver through Ray's object store, so a cluster needs no shared filesyste
 ``sequential`` (Python only) runs everything in this process, for benchmarks and debugging.
 A run's numbers do not depend on the backend.
 
-Large cohorts (:func:`evaluate_cohort`, ``sweep(..., cohort=CohortSpec(...))``): patients
-``k .. k + chunk - 1`` of the held-out seed are one task (a batched simulation of ``chunk`` patients, ``first_patient=k``): each patient's
-model, noise and calibration depend only on (seed, k), so the chunks concatenated equal one
-big batch, bit for bit (the learned policy's matrix products aside, which may round
-differently for another batch size), and the metrics are those
-:class:`~neuromod.runner.NeuromodEvaluator` computes for a run.
+Large cohorts (:func:`evaluate_cohort`, :mod:`~neuromod.sweep.cohort`): the held-out
+patients in chunks, one task each, equal to one big batch bit for bit.
 
 The package, one concept per module (each imports only those before it here):
 :mod:`~neuromod.sweep.common` (``SweepError``, the layouts' version),
