@@ -190,6 +190,13 @@ def test_view_says_how_to_open_the_recording_without_a_display(tmp_path, monkeyp
     assert "--web" in out.stderr and str(tmp_path / "episodes.rrd") in out.stderr
 
 
+def _ctrl_c_reaches_it() -> None:
+    """In the child, before exec: SIGINT back to its default, as in a foreground terminal.
+    A test suite started as a background job (``cmd &`` without job control) has SIGINT
+    ignored, and a child inherits that, so Ctrl-C would never reach the command under test."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_leaves_a_run_directory_that_report_can_read(tmp_path):
     path = tmp_path / "long.toml"
     long = TINY.replace("episode_s = 1.0", "episode_s = 60.0").replace(
@@ -205,6 +212,7 @@ def test_ctrl_c_leaves_a_run_directory_that_report_can_read(tmp_path):
         stderr=subprocess.PIPE,
         text=True,
         env=env,
+        preexec_fn=_ctrl_c_reaches_it,
     )
     summary = run_dir / "summary.json"
     deadline = time.time() + 60

@@ -91,6 +91,13 @@ def _one_error_line(out, *names: str) -> str:
     return lines[0]
 
 
+def _ctrl_c_reaches_it() -> None:
+    """In the child, before exec: SIGINT back to its default, as in a foreground terminal.
+    A test suite started as a background job (``cmd &`` without job control) has SIGINT
+    ignored, and a child inherits that, so Ctrl-C would never reach the command under test."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize(
     ("sig", "status"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"]
 )
@@ -104,6 +111,7 @@ def test_view_web_serves_the_recording_to_a_browser_until_stopped(run_dir, sig, 
         stderr=subprocess.PIPE,
         text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        preexec_fn=_ctrl_c_reaches_it,
     )
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
