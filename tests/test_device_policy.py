@@ -47,7 +47,14 @@ KINDS = {
 }
 
 
-def _controller(kind: str, *, normalizer: bool = True) -> LearnedController:
+F64_TOL_MA = 1e-9
+"""What the device runtime promises in float64: the controller's amplitudes within 1e-9 mA
+(measured: about 1e-15)."""
+
+
+def _controller(
+    kind: str, *, normalizer: bool = True, precision: str = "float32"
+) -> LearnedController:
     torch.manual_seed(0)
     actor = KINDS[kind]()
     with torch.no_grad():  # away from the initial near-centre policy: amplitudes spread out
@@ -56,8 +63,9 @@ def _controller(kind: str, *, normalizer: bool = True) -> LearnedController:
     actor.eval()
     rng = np.random.default_rng(1)
     if not normalizer:
-        return LearnedController(actor)
-    return LearnedController(actor, rng.normal(0, 1, OBS_DIM), rng.uniform(0.1, 4, OBS_DIM), 5.0)
+        return LearnedController(actor, precision=precision)
+    mean, var = rng.normal(0, 1, OBS_DIM), rng.uniform(0.1, 4, OBS_DIM)
+    return LearnedController(actor, mean, var, 5.0, precision=precision)
 
 
 def _observations(n: int = 4000, seed: int = 2) -> np.ndarray:
@@ -73,43 +81,48 @@ def _observations(n: int = 4000, seed: int = 2) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    """Every kind, with and without a normaliser, exported once: (controller, folder)."""
+    """Every kind, with and without a normaliser, in float32 and float64, exported once:
+    (controller, folder) by (kind, normaliser, precision)."""
     out = {}
     for kind in KINDS:
         for norm in (True, False):
-            ctrl = _controller(kind, normalizer=norm)
-            d = tmp_path_factory.mktemp(f"{kind}-{norm}")
-            export_policy(ctrl, d, source={"kind": kind, "normalizer": norm})
-            out[kind, norm] = ctrl, d
+            for prec in ("float32", "float64"):
+                ctrl = _controller(kind, normalizer=norm, precision=prec)
+                d = tmp_path_factory.mktemp(f"{kind}-{norm}-{prec}")
+                export_policy(ctrl, d, source={"kind": kind, "normalizer": norm})
+                out[kind, norm, prec] = ctrl, d
     return out
 
 
+@pytest.mark.parametrize("prec", ["float32", "float64"])
 @pytest.mark.parametrize("norm", [True, False], ids=["normalizer", "raw"])
 @pytest.mark.parametrize("kind", list(KINDS))
-def test_the_numpy_policy_acts_as_the_learned_controller(exported, kind, norm):
-    ctrl, d = exported[kind, norm]
+def test_the_numpy_policy_acts_as_the_learned_controller(exported, kind, norm, prec):
+    ctrl, d = exported[kind, norm, prec]
     policy = load_policy(d)
+    assert policy.precision == ctrl.precision == prec
+    tol = F32_TOL_MA if prec == "float32" else F64_TOL_MA
     obs = _observations()
     if not norm:  # raw infinities reach the MLP (inf - inf = NaN in both): finite rows only
         obs = obs[np.isfinite(obs).all(axis=1)]
     ref, got = ctrl.act(obs), policy.act(obs)
     assert got.dtype == np.float64 and got.shape == ref.shape == (obs.shape[0], 3)
     diff = np.abs(got - ref).max()
-    assert diff <= F32_TOL_MA, diff
-    print(f"{kind} {norm}: max |diff| {diff:.3g} mA, {np.mean(got == ref):.1%} identical")
+    assert diff <= tol, diff
+    print(f"{kind} {norm} {prec}: max |diff| {diff:.3g} mA, {np.mean(got == ref):.1%} identical")
     assert np.all((got >= LOW - 1e-6) & (got <= HIGH + 1e-6))
     # One observation at a time (what a device asks each period), as the controller does.
     for i in (0, 150, 250, 500, 605, 1000, 2000, -1):
         one = policy.act(obs[i])
         assert one.shape == (3,)
-        assert np.abs(one - ctrl.act(obs[i])).max() <= F32_TOL_MA
+        assert np.abs(one - ctrl.act(obs[i])).max() <= tol
         # (numpy's one-row product is BLAS's gemv, not the batch's gemm: equal to rounding)
-        assert np.abs(one - got[i]).max() <= F32_TOL_MA
+        assert np.abs(one - got[i]).max() <= tol
 
 
 def test_torch_itself_agrees_only_to_float32_rounding_between_batch_and_row(exported):
     # Why the tolerance is float32's: the reference is not stable below it either.
-    ctrl, _ = exported["deterministic-relu", True]
+    ctrl, _ = exported["deterministic-relu", True, "float32"]
     obs = _observations(300)
     rows = np.stack([ctrl.act(o) for o in obs])
     assert np.abs(rows - ctrl.act(obs)).max() <= F32_TOL_MA
@@ -117,7 +130,7 @@ def test_torch_itself_agrees_only_to_float32_rounding_between_batch_and_row(expo
 
 @pytest.mark.parametrize("kind", ["gaussian-tanh", "gaussian-clip", "deterministic-relu"])
 def test_the_normaliser_and_the_box_map_are_the_controllers_bit_for_bit(exported, kind):
-    ctrl, d = exported[kind, True]
+    ctrl, d = exported[kind, True, "float32"]
     policy = load_policy(d)
     obs = _observations()
     b = policy._buffers(obs.shape[0])
@@ -133,8 +146,8 @@ def test_the_normaliser_and_the_box_map_are_the_controllers_bit_for_bit(exported
 def test_nan_propagates_as_in_the_controller(exported):
     # LearnedController has no NaN check: NaN observations give NaN amplitudes (the env's
     # shield is what stands behind it); the numpy policy does the same, row by row.
-    for norm in (True, False):
-        ctrl, d = exported["gaussian-tanh", norm]
+    for norm, prec in ((True, "float32"), (False, "float32"), (True, "float64")):
+        ctrl, d = exported["gaussian-tanh", norm, prec]
         obs = np.random.default_rng(4).normal(0.0, 4.0, (64, OBS_DIM))
         obs[3, 2] = np.nan
         obs[5] = np.nan
@@ -144,7 +157,7 @@ def test_nan_propagates_as_in_the_controller(exported):
 
 
 def test_the_artifact_holds_plain_arrays_and_a_manifest(exported):
-    ctrl, d = exported["gaussian-tanh", True]
+    ctrl, d = exported["gaussian-tanh", True, "float32"]
     manifest = json.loads((d / MANIFEST_FILE).read_text())
     assert manifest["format_version"] == FORMAT_VERSION
     assert manifest["source"] == {"kind": "gaussian-tanh", "normalizer": True}
@@ -161,7 +174,7 @@ def test_the_artifact_holds_plain_arrays_and_a_manifest(exported):
         assert np.array_equal(z["b2"], ctrl.actor.mean[4].bias.detach().numpy())
         assert z["obs_mean"].dtype == np.float64 and np.array_equal(z["obs_var"], ctrl.obs_var)
         assert z["low"].dtype == np.float32 and str(z["squash"]) == "tanh"
-    _, raw = exported["deterministic-relu", False]
+    _, raw = exported["deterministic-relu", False, "float32"]
     with np.load(raw / POLICY_FILE, allow_pickle=False) as z:
         assert "obs_mean" not in z.files and json.loads((raw / MANIFEST_FILE).read_text())[
             "steps"
@@ -169,7 +182,7 @@ def test_the_artifact_holds_plain_arrays_and_a_manifest(exported):
 
 
 def test_a_damaged_policy_or_an_unknown_version_is_refused(exported, tmp_path):
-    _, d = exported["deterministic-relu", True]
+    _, d = exported["deterministic-relu", True, "float32"]
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / MANIFEST_FILE).write_bytes((d / MANIFEST_FILE).read_bytes())
@@ -190,7 +203,7 @@ def test_a_damaged_policy_or_an_unknown_version_is_refused(exported, tmp_path):
 
 
 def test_loading_and_acting_need_numpy_only(exported, tmp_path):
-    ctrl, d = exported["gaussian-clip", True]
+    ctrl, d = exported["gaussian-clip", True, "float64"]
     obs = _observations(50)
     np.save(tmp_path / "obs.npy", obs)
     np.save(tmp_path / "ref.npy", ctrl.act(obs))
@@ -204,7 +217,7 @@ def test_loading_and_acting_need_numpy_only(exported, tmp_path):
         policy = load_policy({str(d)!r})
         obs = np.load({str(tmp_path / "obs.npy")!r})
         ref = np.load({str(tmp_path / "ref.npy")!r})
-        assert np.abs(policy.act(obs) - ref).max() <= {F32_TOL_MA!r}
+        assert np.abs(policy.act(obs) - ref).max() <= {F64_TOL_MA!r}
         heavy = sorted(m for m in ("torch", "gymnasium", "cvxpy", "scipy", "neuromod.learn",
                                    "neuromod.controllers") if sys.modules.get(m) is not None)
         assert not heavy, heavy
@@ -218,9 +231,10 @@ def test_loading_and_acting_need_numpy_only(exported, tmp_path):
     assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr
 
 
+@pytest.mark.parametrize("prec", ["float32", "float64"])
 @pytest.mark.parametrize("n", [1, 16])
-def test_act_into_allocates_nothing_once_warm(exported, n):
-    _, d = exported["gaussian-tanh", True]
+def test_act_into_allocates_nothing_once_warm(exported, n, prec):
+    _, d = exported["gaussian-tanh", True, prec]
     policy = load_policy(d)
     obs = _observations(n, seed=5)
     out = np.empty((n, 3))
@@ -294,5 +308,6 @@ def test_a_trained_run_exports_from_its_checkpoint(tmp_path):
         obs = np.concatenate([obs, rng.normal(0.0, 10.0, (500, obs.shape[1])), extreme])
         diff = np.abs(policy.act(obs) - ctrl.act(obs)).max()
         print(f"{name} checkpoint: max |diff| {diff:.3g} mA")
-        assert diff <= F32_TOL_MA
+        assert ctrl.precision == policy.precision == "float64"  # the defaults: as evaluated
+        assert diff <= F64_TOL_MA
         assert policy.obs_mean is not None  # both runs normalise their observations

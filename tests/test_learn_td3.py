@@ -382,7 +382,7 @@ def test_the_learned_controller_acts_as_the_actor_bit_for_bit(kind):
         actor = Actor(5, low, high, (16, 16), "tanh", -0.5, kind.split("-")[1])
     rng = np.random.default_rng(0)
     mean, var = rng.normal(0, 1, 5), rng.uniform(0.1, 4, 5)
-    ctrl = LearnedController(actor, mean, var, obs_clip=3.0)
+    ctrl = LearnedController(actor, mean, var, obs_clip=3.0, precision="float32")
     obs = rng.normal(0, 4, (64, 5))
     x = torch.from_numpy(ctrl.normalize(obs).astype(np.float32))
     ref = actor.deterministic(x).numpy().astype(np.float64)
@@ -390,3 +390,31 @@ def test_the_learned_controller_acts_as_the_actor_bit_for_bit(kind):
     for i in range(8):  # one observation, as a device asks (torch's one-row kernels)
         one = actor.deterministic(x[i : i + 1]).numpy().astype(np.float64)[0]
         assert np.array_equal(ctrl.act(obs[i]), one)
+
+
+@pytest.mark.parametrize("kind", ["gaussian-tanh", "gaussian-clip", "deterministic"])
+def test_the_learned_controller_evaluates_in_float64_by_default(kind):
+    # The default precision is the device runtime's: the float32 weights widened exactly, the
+    # whole pass in float64. It is the actor's action computed on a float64 copy of itself,
+    # to float64 rounding, and the float32 action to float32 rounding.
+    from neuromod.learn.networks import Actor
+
+    torch.manual_seed(1)
+    low, high = np.array([0.0, -1.0]), np.array([3.0, 2.0])
+    if kind == "deterministic":
+        actor = DeterministicActor(5, low, high, (16, 16), "tanh")
+    else:
+        actor = Actor(5, low, high, (16, 16), "tanh", -0.5, kind.split("-")[1])
+    rng = np.random.default_rng(1)
+    mean, var = rng.normal(0, 1, 5), rng.uniform(0.1, 4, 5)
+    ctrl = LearnedController(actor, mean, var, obs_clip=3.0)
+    assert ctrl.precision == "float64"
+    obs = rng.normal(0, 4, (64, 5))
+    wide = copy.deepcopy(actor).double()
+    ref = wide.deterministic(torch.from_numpy(ctrl.normalize(obs))).numpy()
+    u = ctrl.act(obs)
+    assert u.dtype == np.float64 and np.max(np.abs(u - ref)) < 1e-12
+    f32 = LearnedController(actor, mean, var, obs_clip=3.0, precision="float32").act(obs)
+    assert 0 < np.max(np.abs(u - f32)) < 1e-5
+    with pytest.raises(ValueError, match="precision"):
+        LearnedController(actor, mean, var, precision="float16")

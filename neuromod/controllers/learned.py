@@ -6,6 +6,12 @@ observation normaliser saved with the model. It reads the actor's current weight
 call (no copy). The env's shield stands behind
 it as behind every baseline.
 
+``precision``: the arithmetic of the forward pass. ``"float64"`` (the default) evaluates the
+trained float32 weights exactly widened to float64, the precision the exported device runtime
+(:mod:`neuromod.device`) computes in, so what an evaluation reports is what the device runs,
+to 1e-9 mA rather than to float32 rounding; ``"float32"`` is the actor's own training-time
+arithmetic, its ``deterministic`` action bit for bit.
+
     >>> ctrl = LearnedController.from_checkpoint("runs/quickstart/checkpoint.pt")  # doctest: +SKIP
     >>> ctrl.reset(8)                                                              # doctest: +SKIP
     >>> amplitude_ma = ctrl.act(obs)  # (8, obs_dim) -> (8, n_channels), mA        # doctest: +SKIP
@@ -23,6 +29,10 @@ from neuromod.learn.ensemble import tanh_
 from neuromod.learn.networks import Actor, Tanh
 from neuromod.learn.td3_lag import DeterministicActor
 
+PRECISIONS = ("float64", "float32")
+"""The forward pass's arithmetic: float64 (the default; what :mod:`neuromod.device` runs) or
+float32 (the actor's own)."""
+
 
 class LearnedController:
     """A trained actor behind its observation normaliser: the Gaussian
@@ -38,8 +48,12 @@ class LearnedController:
         obs_clip: float = 10.0,
         *,
         name: str = "learned",
+        precision: str = "float64",
     ) -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be 'float64' or 'float32', got {precision!r}")
         self.name = name
+        self.precision = precision
         self.actor = actor
         self.obs_mean = None if obs_mean is None else np.array(obs_mean, dtype=np.float64)
         self.obs_var = None if obs_var is None else np.array(obs_var, dtype=np.float64)
@@ -51,12 +65,23 @@ class LearnedController:
             self._layers, self._squash = _layers(actor.net), "tanh"
         else:
             self._layers, self._squash = _layers(actor.mean), actor.squash
+        if precision == "float64" and any(s[0] == "module" for s in self._layers):
+            raise ValueError(
+                "precision='float64' evaluates Linear, Tanh and ReLU layers only; this actor "
+                "has others: use precision='float32'"
+            )
         # The box map in float32, as the actor's own ``to_box`` computes it.
         self._low = actor.low.detach().cpu().numpy()
+        self._high = actor.high.detach().cpu().numpy()
         self._range = (actor.high - actor.low).detach().cpu().numpy()
+        # float64: the float32 box widened exactly, its width computed in float64.
+        self._low64 = self._low.astype(np.float64)
+        self._range64 = self._high.astype(np.float64) - self._low64
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, *, name: str = "learned") -> LearnedController:
+    def from_checkpoint(
+        cls, path: str | Path, *, name: str = "learned", precision: str = "float64"
+    ) -> LearnedController:
         """Load from a training checkpoint (the file, or the run folder holding it); CPU."""
         state = load_checkpoint(path)
         spec = state["actor_spec"]
@@ -69,7 +94,7 @@ class LearnedController:
         rms = state["obs_rms"]
         mean = None if rms is None else rms["mean"].numpy()
         var = None if rms is None else rms["var"].numpy()
-        return cls(actor, mean, var, state["obs_clip"], name=name)
+        return cls(actor, mean, var, state["obs_clip"], name=name, precision=precision)
 
     @property
     def n_channels(self) -> int:
@@ -91,6 +116,9 @@ class LearnedController:
         obs = np.asarray(observation, dtype=np.float64)
         single = obs.ndim == 1
         obs = self.normalize(obs.reshape(1, -1) if single else obs)
+        if self.precision == "float64":
+            u = self._act64(obs)
+            return u[0] if single else u
         x = torch.from_numpy(obs.astype(np.float32))
         if self._on_cpu:
             a = _forward(self._layers, x)
@@ -102,6 +130,13 @@ class LearnedController:
         # the result is the actor's ``deterministic`` bit for bit.
         u = (self._low + (f + 1.0) * 0.5 * self._range).astype(np.float64)
         return u[0] if single else u
+
+    def _act64(self, obs: np.ndarray) -> np.ndarray:
+        """The forward pass in float64 on the weights widened exactly (on the CPU)."""
+        x = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float64))
+        a = _forward(self._layers, x, torch.float64)
+        f = (a.tanh_() if self._squash == "tanh" else a.clamp_(-1.0, 1.0)).numpy()
+        return self._low64 + (f + 1.0) * 0.5 * self._range64
 
 
 def _layers(mlp: torch.nn.Sequential) -> list[tuple]:
@@ -120,13 +155,17 @@ def _layers(mlp: torch.nn.Sequential) -> list[tuple]:
     return steps
 
 
-def _forward(steps: list[tuple], x: torch.Tensor) -> torch.Tensor:
+def _forward(steps: list[tuple], x: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
     """The MLP on ``x``: the same products as calling it under ``torch.no_grad()``, without
     the module and autograd bookkeeping (a third of the time for one observation, which is
-    what a device asks for every control period)."""
+    what a device asks for every control period). ``dtype``: the parameters widened to it
+    (float64) for this call; None: as they are."""
     for step in steps:
         if step[0] == "linear":
-            x = torch.addmm(step[1], x, step[2])
+            if dtype is None:
+                x = torch.addmm(step[1], x, step[2])
+            else:
+                x = torch.addmm(step[1].to("cpu", dtype), x, step[2].to("cpu", dtype))
         elif step[0] == "module":
             with torch.no_grad():
                 x = step[1](x)

@@ -6,8 +6,10 @@
 - ``steps``: the MLP's steps in order (unicode strings, :data:`~neuromod.device.policy.STEPS`);
 - ``w0, b0, w1, b1, ...``: each linear layer's weight ``(in, out)`` (the transpose of
   ``nn.Linear.weight``, as the controller multiplies by it) and bias ``(out,)``, float32;
-- ``squash``: ``"tanh"`` or ``"clip"``; ``low``, ``range``: the action box's lower bound and
-  width, float32 (mA);
+- ``squash``: ``"tanh"`` or ``"clip"``; ``low``, ``range``, ``high``: the action box's lower
+  bound, width and upper bound, float32 (mA);
+- ``precision``: ``"float64"`` or ``"float32"``, the controller's arithmetic, which the
+  runtime repeats;
 - ``obs_mean``, ``obs_var`` (float64, ``(obs_dim,)``), present only with a normaliser, and
   ``obs_clip`` (float64 scalar).
 
@@ -89,6 +91,8 @@ def policy_arrays(controller: LearnedController) -> dict[str, np.ndarray]:
     arrays["squash"] = np.array(str(controller._squash))
     arrays["low"] = np.asarray(controller._low).copy()
     arrays["range"] = np.asarray(controller._range).copy()
+    arrays["high"] = np.asarray(controller._high).copy()
+    arrays["precision"] = np.array(str(getattr(controller, "precision", "float32")))
     if controller.obs_mean is not None:
         arrays["obs_mean"] = np.array(controller.obs_mean, dtype=np.float64)
         arrays["obs_var"] = np.array(controller.obs_var, dtype=np.float64)
@@ -117,6 +121,7 @@ def export_policy(controller: LearnedController, out_dir: str | Path, *, source:
         "obs_dim": int(arrays["w0"].shape[0]),
         "n_channels": int(arrays["low"].shape[0]),
         "squash": str(arrays["squash"]),
+        "precision": str(arrays["precision"]),
         "steps": arrays["steps"].tolist(),
         "normalizer": "obs_mean" in arrays,
         "files": {POLICY_FILE: {"sha256": _sha256(npz)}},
@@ -180,4 +185,6 @@ def load_policy(art_dir: str | Path) -> NumpyPolicy:
         arrays.get("obs_mean"),
         arrays.get("obs_var"),
         float(arrays["obs_clip"]),
+        high=arrays.get("high"),
+        precision=str(arrays["precision"]) if "precision" in arrays else "float32",
     )

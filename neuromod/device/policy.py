@@ -1,7 +1,15 @@
 """The learned policy in numpy: :class:`~neuromod.controllers.learned.LearnedController`'s
-evaluation action without torch.
+evaluation action without torch, in the controller's precision.
 
-The arithmetic follows the controller's step by step, in the same dtypes: the normaliser in
+``precision="float64"`` (the controller's default, and the device runtime's): the float32
+weights widened exactly, the normaliser, every layer, the squash and the box map
+``low + (f + 1) * 0.5 * (high - low)`` in float64. Numpy's and torch's float64 products and
+transcendental functions differ in the last float64 places only (about 1e-16 relative), so
+the amplitudes agree with the controller's to about 1e-15 mA: far inside the 1e-9 mA the
+device runtime promises. The learners' tanh is evaluated as ``np.tanh`` here (the same
+function; ``2 sigmoid(2x) - 1`` is only how torch computes it fast).
+
+``precision="float32"``: the arithmetic follows the controller's step by step, in the same dtypes: the normaliser in
 float64 (``clip((obs - mean) / sqrt(var + 1e-8), -clip, clip)``), one cast to float32, every
 layer ``x @ W + b`` in float32, the hidden activations (the learners' tanh as
 ``2 sigmoid(2x) - 1``, ReLU, or tanh), the squash (tanh or clip to [-1, 1]), the box map
@@ -27,6 +35,7 @@ LINEAR, SIGMOID_TANH, TANH, RELU = "linear", "sigmoid_tanh", "tanh", "relu"
 learners' tanh (``2 sigmoid(2x) - 1``), ``tanh`` and ReLU."""
 STEPS = (LINEAR, SIGMOID_TANH, TANH, RELU)
 SQUASHES = ("tanh", "clip")
+PRECISIONS = ("float64", "float32")
 STD_EPS = 1e-8
 """The normaliser's variance floor, as :class:`LearnedController` adds it."""
 
@@ -51,7 +60,13 @@ class NumpyPolicy:
         obs_mean: np.ndarray | None = None,
         obs_var: np.ndarray | None = None,
         obs_clip: float = 10.0,
+        *,
+        high: np.ndarray | None = None,
+        precision: str = "float64",
     ) -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be 'float64' or 'float32', got {precision!r}")
+        self.precision = precision
         steps = tuple(str(s) for s in steps)
         unknown = sorted(set(steps) - set(STEPS))
         if unknown:
@@ -78,6 +93,16 @@ class NumpyPolicy:
         self.squash = squash
         self.low = np.ascontiguousarray(low, dtype=np.float32).reshape(-1)
         self.range = np.ascontiguousarray(range_, dtype=np.float32).reshape(-1)
+        self.high = (
+            self.low + self.range
+            if high is None
+            else np.ascontiguousarray(high, dtype=np.float32).reshape(-1)
+        )
+        # float64: the weights and the box widened exactly, the box's width taken in float64.
+        self._w64 = [w.astype(np.float64) for w in self.weights]
+        self._b64 = [b.astype(np.float64) for b in self.biases]
+        self._low64 = self.low.astype(np.float64)
+        self._range64 = self.high.astype(np.float64) - self._low64
         if self.low.shape != self.range.shape or self.low.shape[0] != self.weights[-1].shape[1]:
             raise ValueError(
                 f"box of {self.low.shape} / {self.range.shape} for {self.weights[-1].shape[1]} outputs"
@@ -103,6 +128,10 @@ class NumpyPolicy:
             "neg_one": np.array(-1.0, f32),
             "lo": np.array(-self.obs_clip, f64),
             "hi": np.array(self.obs_clip, f64),
+            "one64": np.array(1.0, f64),
+            "half64": np.array(0.5, f64),
+            "zero64": np.array(0.0, f64),
+            "neg_one64": np.array(-1.0, f64),
         }
         self._n = -1
         self._bufs: dict[str, Any] = {}
@@ -128,6 +157,10 @@ class NumpyPolicy:
                 return None if v is None else np.ascontiguousarray(np.broadcast_to(v, (n, v.size)))
 
             self._bufs = {
+                "h64": [np.empty((n, w.shape[1]), np.float64) for w in self.weights],
+                "bias64": [rows(b) for b in self._b64],
+                "low64": rows(self._low64),
+                "range64": rows(self._range64),
                 "norm": np.empty((n, self.obs_dim), np.float64),
                 "x": np.empty((n, self.obs_dim), np.float32),
                 "h": [np.empty((n, w.shape[1]), np.float32) for w in self.weights],
@@ -152,7 +185,42 @@ class NumpyPolicy:
             raise ValueError(f"out of shape {out.shape}, expected ({n}, {self.n_channels})")
         b = self._buffers(n)
         with np.errstate(over="ignore", invalid="ignore"):  # exp(+big) = inf, NaN in: as torch
+            if self.precision == "float64":
+                return self._forward64(obs, out, b)
             return self._forward(obs, out, b)
+
+    def _forward64(self, obs: np.ndarray, out: np.ndarray, b: dict[str, Any]) -> np.ndarray:
+        c = self._c
+        x = obs
+        if self.obs_mean is not None:
+            x = b["norm"]
+            np.subtract(obs, b["mean"], out=x)
+            np.divide(x, b["std"], out=x)
+            np.maximum(x, c["lo"], out=x)
+            np.minimum(x, c["hi"], out=x)
+        layer = 0
+        for step in self.steps:
+            if step == LINEAR:
+                h = b["h64"][layer]
+                np.matmul(x, self._w64[layer], out=h)
+                np.add(h, b["bias64"][layer], out=h)
+                x = h
+                layer += 1
+            elif step == RELU:
+                np.maximum(x, c["zero64"], out=x)
+            else:  # SIGMOID_TANH and TANH: the same function
+                np.tanh(x, out=x)
+        if self.squash == "tanh":
+            np.tanh(x, out=x)
+        else:
+            np.maximum(x, c["neg_one64"], out=x)
+            np.minimum(x, c["one64"], out=x)
+        # low + (f + 1) * 0.5 * (high - low), left to right, as the controller.
+        np.add(x, c["one64"], out=out)
+        np.multiply(out, c["half64"], out=out)
+        np.multiply(out, b["range64"], out=out)
+        np.add(b["low64"], out, out=out)
+        return out
 
     def _forward(self, obs: np.ndarray, out: np.ndarray, b: dict[str, Any]) -> np.ndarray:
         c = self._c
