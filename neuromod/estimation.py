@@ -40,11 +40,12 @@ reference (:class:`FilterpyBank`); the tests check both paths agree with it with
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import stats
+
+from neuromod.device.kalman import filter2
 
 
 # ---------------------------------------------------------------------------------------
@@ -178,7 +179,8 @@ class BatchKalman:
     def _run2(self, z: np.ndarray, u: np.ndarray | None) -> np.ndarray:
         """:meth:`run` for k = 2 in Python floats, system by system: the same products and
         sums as :meth:`predict` and :meth:`update` (F P F' as (F P) F', the Joseph form),
-        entry by entry, so the two paths agree to rounding."""
+        entry by entry, so the two paths agree to rounding. The step itself is
+        :func:`neuromod.device.kalman.filter2`, which the device runtime runs too."""
         n, T = z.shape
         bu = None
         if self.B is not None and u is not None:
@@ -186,69 +188,25 @@ class BatchKalman:
         xs, ps = self.x.tolist(), self.P.reshape(n, 4).tolist()
         zs = z.tolist()
         used = np.zeros((n, T), dtype=bool)
-        gate, max_rej, track = self.gate, self.max_rejections, self.track_likelihood
+        track = self.track_likelihood
         rejected, missing, streaks = self.rejected, self.missing, self._streak
-        two_pi = 2 * np.pi
         for i in range(n):
-            f00, f01, f10, f11, q00, q01, q10, q11, h0, h1, r = self._const2[i]
-            b0, b1 = (0.0, 0.0) if bu is None else bu[i]
-            x0, x1 = xs[i]
-            p00, p01, p10, p11 = ps[i]
-            streak = int(streaks[i])
-            n_rej = n_miss = 0
-            ll = float(self.log_likelihood[i])
-            row = zs[i]
-            for t in range(T):
-                # Predict: x = F x + B u; P = (F P) F' + Q.
-                x0, x1 = f00 * x0 + f01 * x1, f10 * x0 + f11 * x1
-                if bu is not None:
-                    x0, x1 = x0 + b0, x1 + b1
-                a00, a01 = f00 * p00 + f01 * p10, f00 * p01 + f01 * p11
-                a10, a11 = f10 * p00 + f11 * p10, f10 * p01 + f11 * p11
-                p00, p01 = a00 * f00 + a01 * f01 + q00, a00 * f10 + a01 * f11 + q01
-                p10, p11 = a10 * f00 + a11 * f01 + q10, a10 * f10 + a11 * f11 + q11
-                # Update, where the measurement is finite and inside the gate.
-                zt = row[t]
-                if not math.isfinite(zt):
-                    n_miss += 1
-                    continue
-                ph0, ph1 = p00 * h0 + p01 * h1, p10 * h0 + p11 * h1
-                s = h0 * ph0 + h1 * ph1 + r
-                nu = zt - (h0 * x0 + h1 * x1)
-                d2 = nu * nu / s
-                if gate is not None:
-                    if not d2 <= gate:
-                        if streak < max_rej:
-                            n_rej += 1
-                            streak += 1
-                            continue
-                        # Forced re-acquisition: inflate P so the measurement sits on the gate.
-                        sc = d2 / gate
-                        p00, p01, p10, p11 = p00 * sc, p01 * sc, p10 * sc, p11 * sc
-                        ph0, ph1 = p00 * h0 + p01 * h1, p10 * h0 + p11 * h1
-                        s = h0 * ph0 + h1 * ph1 + r
-                        d2 = nu * nu / s
-                    streak = 0
-                k0, k1 = ph0 / s, ph1 / s
-                x0, x1 = x0 + k0 * nu, x1 + k1 * nu
-                # Joseph form: P = (I - K H) P (I - K H)' + K R K'.
-                i00, i01, i10, i11 = 1.0 - k0 * h0, -(k0 * h1), -(k1 * h0), 1.0 - k1 * h1
-                m00, m01 = i00 * p00 + i01 * p10, i00 * p01 + i01 * p11
-                m10, m11 = i10 * p00 + i11 * p10, i10 * p01 + i11 * p11
-                p00, p01 = (
-                    m00 * i00 + m01 * i01 + r * (k0 * k0),
-                    m00 * i10 + m01 * i11 + r * (k0 * k1),
-                )
-                p10, p11 = (
-                    m10 * i00 + m11 * i01 + r * (k1 * k0),
-                    m10 * i10 + m11 * i11 + r * (k1 * k1),
-                )
-                used[i, t] = True
-                if track:
-                    ll += -0.5 * (math.log(two_pi * s) + d2)
-            xs[i] = [x0, x1]
-            ps[i] = [p00, p01, p10, p11]
-            streaks[i] = streak
+            state = [*xs[i], *ps[i], int(streaks[i])]
+            row: list[bool] = []
+            n_rej, n_miss, ll = filter2(
+                state,
+                self._const2[i],
+                zs[i],
+                None if bu is None else bu[i],
+                self.gate,
+                self.max_rejections,
+                row,
+                float(self.log_likelihood[i]) if track else None,
+            )
+            used[i] = row
+            xs[i] = state[0:2]
+            ps[i] = state[2:6]
+            streaks[i] = state[6]
             rejected[i] += n_rej
             missing[i] += n_miss
             if track:

@@ -149,6 +149,9 @@ class PatientLoop:
         self.applied = np.zeros((self.n, self.limits.n_channels))
         self._was_on = np.zeros(self.n, dtype=bool)  # stimulation on last period (the channel)
         self.estimate: Estimate | None = None
+        self.measured: np.ndarray | None = None
+        """(n,): the measured biomarker of the last period (NaN: dropout), the device's input
+        with :attr:`patients`' ``lfp``; None before the first :meth:`reset`."""
 
     # ---- calibration -------------------------------------------------------------------
     def _calibrate(self, calibration_s: float) -> None:
@@ -239,6 +242,7 @@ class PatientLoop:
         self.estimator.reset()
         self.applied = np.zeros((self.n, self.limits.n_channels))
         self._was_on = np.zeros(self.n, dtype=bool)
+        self.measured = np.asarray(z, dtype=float)[:, 0].copy()
         self.estimate = self.estimator.update(z, self.patients.lfp, self.applied)
         if self.detector is not None:
             self.detector.reset()
@@ -263,6 +267,7 @@ class PatientLoop:
         u = np.clip(np.nan_to_num(u, nan=0.0), self.limits.lower_ma, self.limits.upper_ma)
         z = self.patients.step(u)
         self.applied = u
+        self.measured = np.asarray(z, dtype=float)[:, 0].copy()
         self.estimate = self.estimator.update(z, self.patients.lfp, u)
         if self.detector is not None:
             self._detect(u)

@@ -579,11 +579,46 @@ class Shield:
             return None
         return proposed.ravel().tolist(), previous.ravel().tolist()  # Python floats
 
+    def project_values(self, proposed: list, previous: list) -> tuple[list, int, int]:
+        """One env in Python floats, without the record: ``(applied, fallback, override)``,
+        the applied command as a list of floats, its :class:`Fallback` code and its
+        :class:`Override` flags. The same command as :meth:`project` (the same code on its
+        one-env path; the array path for a shield that has none). For a caller that keeps
+        its own books, such as the device runtime (:mod:`neuromod.device.runtime`), where
+        building the :class:`Interventions` record would cost more than the projection."""
+        if self._one:
+            u, _, _, fb, ov = self._one_values(
+                [float(x) for x in proposed], [float(x) for x in previous]
+            )
+            return u, int(fb), ov
+        c = self.n_channels
+        u, rec = self.project(
+            np.asarray(proposed, float).reshape(1, c), np.asarray(previous, float).reshape(1, c)
+        )
+        ov = 0 if rec.override is None else int(rec.override[0])
+        return u[0].tolist(), int(rec.fallback[0]), ov
+
     def _project_one(self, p: list, prev: list) -> tuple[np.ndarray, Interventions]:
         """:meth:`project` for one env (a device's case) in Python floats: the same bounds,
         projection, verification, clamp and fallback, value for value (fewer than
         :data:`ONE_ENV_MAX_CHANNELS` channels, where numpy sums in the same order), without
         numpy's cost per call on arrays of one row."""
+        u, lo, hi, fb, ov = self._one_values(p, prev)
+        record = Interventions(
+            np.array([p]),
+            np.array([u]),
+            np.array([lo]),
+            np.array([hi]),
+            self._amin,
+            self._amax,
+            self._total,
+            np.array([fb], dtype=np.int8),
+            np.array([ov], dtype=np.int8) if ov else None,
+        )
+        return np.array([u]), record
+
+    def _one_values(self, p: list, prev: list) -> tuple[list, list, list, Fallback, int]:
+        """The one-env path's numbers: ``(applied, lo, hi, fallback, override)``."""
         amin, amax, up, down, default = self._lists
         total, rc = self._total, range(self.n_channels)
         fb = Fallback.NONE
@@ -633,18 +668,7 @@ class Shield:
             f = self._closed_form_one(pf if self.fallback == "hold" else default, lo, hi)
             f = [min(max(f[c], lo[c]), hi[c]) for c in rc]
             u = f if self._verify_one(f, lo, hi) else list(lo)
-        record = Interventions(
-            np.array([p]),
-            np.array([u]),
-            np.array([lo]),
-            np.array([hi]),
-            self._amin,
-            self._amax,
-            total,
-            np.array([fb], dtype=np.int8),
-            np.array([ov], dtype=np.int8) if ov else None,
-        )
-        return np.array([u]), record
+        return u, lo, hi, fb, ov
 
     def _closed_form_one(self, p: list, lo: list, hi: list) -> list:
         """:func:`project_box_halfspace` on one row, in Python floats (the same steps)."""

@@ -11,7 +11,7 @@ from typing import Annotated
 import typer
 
 from neuromod import __version__
-from neuromod.cli.data import export_cmd, fit_cmd, replay_cmd
+from neuromod.cli.data import export_cmd, export_controller_cmd, fit_cmd, replay_cmd
 from neuromod.cli.options import _OneLineUsageErrors
 from neuromod.cli.run import evaluate_cmd, run_cmd, sweep_cmd, train_cmd
 from neuromod.cli.tools import limits_cmd, report_cmd, scenarios_cmd, validate_cmd, view_cmd
@@ -55,5 +55,6 @@ app.command("sweep")(sweep_cmd)
 app.command("validate")(validate_cmd)
 app.command("scenarios")(scenarios_cmd)
 app.command("export")(export_cmd)
+app.command("export-controller")(export_controller_cmd)
 app.command("replay")(replay_cmd)
 app.command("fit")(fit_cmd)

@@ -85,6 +85,94 @@ def export_cmd(
     print(result.out)
 
 
+def export_controller_cmd(
+    run_dir: RunDirArg,
+    out: Annotated[
+        Path | None,
+        _out_option("Output directory (default RUN_DIR/export/controller)."),
+    ] = None,
+    checkpoint: Annotated[
+        Path | None,
+        _checkpoint_option("The checkpoint to export (default: the run's learned controller)."),
+    ] = None,
+    verify_episodes: Annotated[
+        int,
+        typer.Option(
+            "--verify-episodes",
+            help="Evaluation episodes to replay through the exported runtime and compare "
+            "with the training stack (0: no check).",
+        ),
+    ] = 1,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace an earlier export there.")
+    ] = False,
+) -> None:
+    """Export the run's learned controller as a torch-free device artifact (docs/device.md):
+    the policy, each held-out patient's calibrated estimator and detector, the limits and the
+    shield's settings, with a manifest; then replay evaluation episodes through it and check
+    its commands equal the training stack's within 1e-9 mA and pass the hard-limit audit."""
+    if not 0 <= verify_episodes <= 1000:
+        fail(f"--verify-episodes: {verify_episodes} is not allowed (allowed: 0 to 1000)")
+    _run_dir(run_dir)
+    scen = run_dir / "scenario.toml"
+    if not scen.is_file():
+        fail(f"{scen}: no such file (allowed: a run directory that `neuromod run` wrote)")
+    from neuromod.device.controller import ExportError
+    from neuromod.device.export import export_controller, run_checkpoint
+
+    s = _load(str(scen))
+    if s.is_walker:
+        fail(
+            f"{scen}: a walker task (allowed: a neuromodulation run; the device runtime is for stimulators)"
+        )
+    try:
+        ckpt = checkpoint if checkpoint is not None else run_checkpoint(run_dir, s)
+    except ExportError as e:
+        fail(str(e))
+    _check_checkpoint(ckpt, s, "--checkpoint" if checkpoint is not None else str(run_dir))
+    target = out if out is not None else run_dir / "export" / "controller"
+    if target.exists() and not target.is_dir():
+        fail(f"--out: {target}: not a directory")
+    if target.exists() and any(target.iterdir()):
+        if not overwrite:
+            fail(f"--out: {target}: not empty (allowed: a new or empty directory, or --overwrite)")
+        if not (target / "manifest.json").is_file():
+            fail(f"--out: {target}: not an earlier export (no manifest.json), not replaced")
+    created = _writable_dir(target, "--out" if out is not None else None)
+    try:
+        manifest = export_controller(
+            run_dir, target, checkpoint=ckpt, verify_episodes=verify_episodes, overwrite=overwrite
+        )
+    except ExportError as e:
+        _remove_new(created)
+        fail(str(e))
+    except BaseException:
+        _remove_new(created)
+        raise
+    n = len(manifest["patient_ids"])
+    print(f"wrote the controller for {n} patient{'s' if n != 1 else ''} to {target}")
+    v = manifest.get("verification")
+    if v is not None:
+        verdict = "equal" if v["equal"] else "NOT EQUAL"
+        print(
+            f"checked on {v['episodes']} episode(s) x {v['patients']} patients x "
+            f"{v['periods_per_episode']} periods: max |runtime - training stack| = "
+            f"{v['max_abs_diff_ma']:.3g} mA ({verdict} within {v['tolerance_ma']:g} mA), "
+            f"{v['hard_limit_violations']} hard-limit violations"
+        )
+        if not v["equal"] or v["hard_limit_violations"]:
+            raise typer.Exit(1)
+
+
+def _remove_new(created: Path | None) -> None:
+    """After a failed export: remove the folders this invocation created (never one that
+    existed before; an earlier export is replaced only once the new one is complete)."""
+    if created is not None:
+        import shutil
+
+        shutil.rmtree(created, ignore_errors=True)
+
+
 def replay_cmd(
     recording: Annotated[
         Path,

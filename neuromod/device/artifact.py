@@ -133,6 +133,11 @@ def export_policy(controller: LearnedController, out_dir: str | Path, *, source:
     return out
 
 
+CONTROLLER_FORMATS = {FORMAT: FORMAT_VERSION, "neuromod-device-controller": 1}
+"""The manifests :func:`load_policy` reads: a policy export, or a whole controller's
+(:mod:`neuromod.device.controller`), whose ``policy.npz`` is the same file."""
+
+
 def read_manifest(art_dir: str | Path) -> dict[str, Any]:
     """The manifest, checked for its format and version (one-line ValueError otherwise)."""
     path = Path(art_dir) / MANIFEST_FILE
@@ -140,26 +145,29 @@ def read_manifest(art_dir: str | Path) -> dict[str, Any]:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not a manifest (not JSON: {e.msg})") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+    fmt = manifest.get("format") if isinstance(manifest, dict) else None
+    if fmt not in CONTROLLER_FORMATS:
         raise ValueError(f"{path}: not a {FORMAT} manifest")
-    if manifest.get("format_version") != FORMAT_VERSION:
+    if manifest.get("format_version") != CONTROLLER_FORMATS[fmt]:
         raise ValueError(
             f"{path}: format version {manifest.get('format_version')!r} is unknown "
-            f"(this runtime reads version {FORMAT_VERSION})"
+            f"(this runtime reads version {CONTROLLER_FORMATS[fmt]})"
         )
     return manifest
 
 
-def load_policy(art_dir: str | Path) -> NumpyPolicy:
-    """The exported policy as a :class:`NumpyPolicy`, after checking the manifest's format
-    version and ``policy.npz``'s sha256 (one-line ValueError when either does not match)."""
-    art_dir = Path(art_dir)
-    manifest = read_manifest(art_dir)
-    npz = art_dir / POLICY_FILE
+def read_arrays(
+    art_dir: Path, manifest: dict[str, Any], name: str, declared: dict[str, Any]
+) -> dict[str, np.ndarray]:
+    """The arrays of ``art_dir / name`` after checking its sha256 against the manifest and
+    every declared array's shape and dtype (one-line ValueError when anything differs)."""
+    npz = Path(art_dir) / name
     try:
-        expected = manifest["files"][POLICY_FILE]["sha256"]
+        expected = manifest["files"][name]["sha256"]
     except (KeyError, TypeError):
-        raise ValueError(f"{art_dir / MANIFEST_FILE}: no sha256 for {POLICY_FILE}") from None
+        raise ValueError(f"{Path(art_dir) / MANIFEST_FILE}: no sha256 for {name}") from None
+    if not npz.is_file():
+        raise ValueError(f"{npz}: no such file (the manifest lists it)")
     actual = _sha256(npz)
     if actual != expected:
         raise ValueError(
@@ -168,11 +176,15 @@ def load_policy(art_dir: str | Path) -> NumpyPolicy:
         )
     with np.load(npz, allow_pickle=False) as data:
         arrays = {k: data[k] for k in data.files}
-    declared = manifest.get("arrays", {})
-    for name, meta in declared.items():
-        a = arrays.get(name)
+    for key, meta in declared.items():
+        a = arrays.get(key)
         if a is None or list(a.shape) != meta["shape"] or a.dtype.str != meta["dtype"]:
-            raise ValueError(f"{npz}: array {name!r} does not match the manifest")
+            raise ValueError(f"{npz}: array {key!r} does not match the manifest")
+    return arrays
+
+
+def policy_from_arrays(arrays: dict[str, np.ndarray]) -> NumpyPolicy:
+    """A :class:`NumpyPolicy` from the arrays of ``policy.npz``."""
     steps = [str(s) for s in arrays["steps"].tolist()]
     n_linear = steps.count(LINEAR)
     return NumpyPolicy(
@@ -188,3 +200,15 @@ def load_policy(art_dir: str | Path) -> NumpyPolicy:
         high=arrays.get("high"),
         precision=str(arrays["precision"]) if "precision" in arrays else "float32",
     )
+
+
+def load_policy(art_dir: str | Path) -> NumpyPolicy:
+    """The exported policy as a :class:`NumpyPolicy`, after checking the manifest's format
+    version and ``policy.npz``'s sha256 (one-line ValueError when either does not match).
+    Reads a policy export or a whole controller's."""
+    art_dir = Path(art_dir)
+    manifest = read_manifest(art_dir)
+    declared = manifest.get("arrays", {})
+    if manifest["format"] != FORMAT:
+        declared = declared.get(POLICY_FILE, {})
+    return policy_from_arrays(read_arrays(art_dir, manifest, POLICY_FILE, declared))
