@@ -120,6 +120,34 @@ def test_the_numpy_policy_acts_as_the_learned_controller(exported, kind, norm, p
         assert np.abs(one - got[i]).max() <= tol
 
 
+@pytest.mark.parametrize("norm", [True, False], ids=["normalizer", "raw"])
+@pytest.mark.parametrize("kind", list(KINDS))
+def test_the_runtimes_one_row_path_acts_as_the_learned_controller(exported, kind, norm):
+    """``act_row`` (the device runtime's call: biases folded into the products) gives the
+    controller's float64 amplitudes within 1e-9 mA, row by row, and allocates nothing."""
+    ctrl, d = exported[kind, norm, "float64"]
+    policy = load_policy(d)
+    obs = _observations(1000)
+    obs = obs[np.isfinite(obs).all(axis=1)]  # the runtime's observations are bounded
+    ref = ctrl.act(obs)
+    out = np.empty(3)
+    worst = max(float(np.abs(policy.act_row(o, out) - r).max()) for o, r in zip(obs, ref))
+    assert worst <= F64_TOL_MA, worst
+    policy.act_row(obs[0], out)
+    tracemalloc.start()
+    try:
+        base, _ = tracemalloc.get_traced_memory()
+        tracemalloc.reset_peak()
+        for o in obs[:500]:
+            policy.act_row(o, out)
+        cur, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert cur - base <= 64 and peak - base <= 1024, (cur - base, peak - base)
+    with pytest.raises(ValueError, match="float64"):
+        load_policy(exported[kind, norm, "float32"][1]).act_row(obs[0], out)
+
+
 def test_torch_itself_agrees_only_to_float32_rounding_between_batch_and_row(exported):
     # Why the tolerance is float32's: the reference is not stable below it either.
     ctrl, _ = exported["deterministic-relu", True, "float32"]

@@ -135,6 +135,7 @@ class NumpyPolicy:
         }
         self._n = -1
         self._bufs: dict[str, Any] = {}
+        self._row: dict[str, Any] | None = None
 
     @property
     def obs_dim(self) -> int:
@@ -267,6 +268,80 @@ class NumpyPolicy:
         np.add(b["low"], u, out=u)
         np.copyto(out, u)
         return out
+
+    def act_row(self, obs: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """One observation ``(obs_dim,)`` (float64) -> ``out`` ``(n_channels,)`` (float64),
+        float64 precision only: the device runtime's call, about half the numpy calls of
+        :meth:`act_into`. Each layer is one vector-matrix product with the bias folded in as
+        a last weight row against a constant 1 input (``[x, 1] @ [[W], [b]]``), so BLAS adds
+        the bias inside the dot product instead of after it: the same function, rounded
+        differently in the last float64 place (about 1e-16 relative); the normaliser, the
+        activations, the squash and the box map ``low + (f + 1) * (0.5 range)`` (equal to
+        ``(f + 1) * 0.5 * range`` bit for bit: halving is exact) as :meth:`act_into`.
+        Allocation-free after the first call; the inputs are never NaN in the runtime (its
+        observations are bounded), where no floating-point warning can arise."""
+        if self.precision != "float64":
+            raise ValueError("act_row is the float64 path; this policy is float32")
+        r = self._row
+        if r is None:
+            r = self._row = self._row_buffers()
+        x = r["x"]
+        xv = x[:-1]
+        if self.obs_mean is None:
+            np.copyto(xv, obs)
+        else:
+            np.subtract(obs, r["mean"], out=xv)
+            np.divide(xv, r["std"], out=xv)
+            np.maximum(xv, r["lo"], out=xv)
+            np.minimum(xv, r["hi"], out=xv)
+        for w, h, hv, acts in r["layers"]:
+            np.dot(x, w, out=hv)
+            for a in acts:
+                if a == RELU:
+                    np.maximum(hv, r["zero"], out=hv)
+                else:
+                    np.tanh(hv, out=hv)
+            x = h
+        # x: the last layer's output (no trailing 1).
+        if self.squash == "tanh":
+            np.tanh(x, out=x)
+        else:
+            np.maximum(x, r["neg_one"], out=x)
+            np.minimum(x, r["one"], out=x)
+        np.add(x, r["one"], out=out)
+        np.multiply(out, r["half_range"], out=out)
+        np.add(r["low"], out, out=out)
+        return out
+
+    def _row_buffers(self) -> dict[str, Any]:
+        layers, acts = [], None
+        n_lin = self.steps.count(LINEAR)
+        i = 0
+        for step in self.steps:
+            if step == LINEAR:
+                w = np.concatenate([self._w64[i], self._b64[i][None, :]], axis=0)
+                last = i == n_lin - 1
+                h = np.ones(w.shape[1] + (0 if last else 1))  # hidden: a trailing constant 1
+                acts = []
+                layers.append((np.ascontiguousarray(w), h, h if last else h[:-1], acts))
+                i += 1
+            else:
+                acts.append(step)
+        x = np.ones(self.obs_dim + 1)
+        f64 = np.float64
+        return {
+            "x": x,
+            "layers": layers,
+            "mean": self.obs_mean,
+            "std": self._std,
+            "lo": np.array(-self.obs_clip, f64),
+            "hi": np.array(self.obs_clip, f64),
+            "zero": np.array(0.0, f64),
+            "one": np.array(1.0, f64),
+            "neg_one": np.array(-1.0, f64),
+            "half_range": 0.5 * self._range64,
+            "low": self._low64.copy(),
+        }
 
     def act(self, observation: np.ndarray) -> np.ndarray:
         """Observation ``(n, obs_dim)`` -> amplitude ``(n, n_channels)``, mA (float64, a new

@@ -232,6 +232,7 @@ class DeviceController:
         self._B = np.ascontiguousarray(B[None])  # (1, 2, 1 + q): numpy's product, as the stack
         self._inputs = np.zeros((1, B.shape[1], 1))
         self._bu = np.empty((1, 2, 1))
+        self._bu_flat = self._bu.reshape(2)  # a view: [b0, b1] of B [1, u_t, ...]
         # The rhythm filter.
         self._rh_const = [float(v) for v in params["rhythm_const"]]
         self._rh_x0 = [float(v) for v in params["rhythm_x0"]]
@@ -318,7 +319,6 @@ class DeviceController:
         inp[0, 2:, 0] = inp[0, 1:-1, 0]
         inp[0, 1, 0] = u_tot
         np.matmul(self._B, inp, out=self._bu)
-        bu = self._bu
         used = self._used
         used.clear()
         lvl = self._lvl
@@ -326,7 +326,7 @@ class DeviceController:
             lvl,
             self._lvl_const,
             (float(z),),
-            [float(bu[0, 0, 0]), float(bu[0, 1, 0])],
+            self._bu_flat.tolist(),
             self._lvl_gate,
             self._lvl_max_rej,
             used,
@@ -359,7 +359,7 @@ class DeviceController:
                 o[6 + c + j] = _bounded(v)
         # 4. Act (float32 observation, widened exactly).
         np.copyto(self._obs64, self._obs32)
-        self.policy.act_into(self._obs64, self._proposal)
+        self.policy.act_row(self._obs64[0], self._proposal[0])
         # 5. Shield, from the previous command.
         u, self.fallback, self.override = self.shield.project_values(
             self._proposal[0].tolist(), self._prev
