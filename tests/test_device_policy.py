@@ -131,14 +131,15 @@ def test_the_runtimes_one_row_path_acts_as_the_learned_controller(exported, kind
     obs = obs[np.isfinite(obs).all(axis=1)]  # the runtime's observations are bounded
     ref = ctrl.act(obs)
     out = np.empty(3)
-    worst = max(float(np.abs(policy.act_row(o, out) - r).max()) for o, r in zip(obs, ref))
+    worst = max(float(np.abs(policy.act_row(o, out) - r).max()) for o, r in zip(obs, ref, strict=True))
     assert worst <= F64_TOL_MA, worst
-    policy.act_row(obs[0], out)
+    rows = list(obs[:500])
+    policy.act_row(rows[0], out)
     tracemalloc.start()
     try:
         base, _ = tracemalloc.get_traced_memory()
         tracemalloc.reset_peak()
-        for o in obs[:500]:
+        for o in rows:
             policy.act_row(o, out)
         cur, peak = tracemalloc.get_traced_memory()
     finally:
