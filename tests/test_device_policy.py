@@ -131,7 +131,9 @@ def test_the_runtimes_one_row_path_acts_as_the_learned_controller(exported, kind
     obs = obs[np.isfinite(obs).all(axis=1)]  # the runtime's observations are bounded
     ref = ctrl.act(obs)
     out = np.empty(3)
-    worst = max(float(np.abs(policy.act_row(o, out) - r).max()) for o, r in zip(obs, ref, strict=True))
+    worst = max(
+        float(np.abs(policy.act_row(o, out) - r).max()) for o, r in zip(obs, ref, strict=True)
+    )
     assert worst <= F64_TOL_MA, worst
     rows = list(obs[:500])
     policy.act_row(rows[0], out)

@@ -334,5 +334,12 @@ def test_a_damaged_or_foreign_export_is_refused_in_one_line(quickstart_art, tmp_
     (tmp_path / "v99" / MANIFEST_FILE).write_text(json.dumps(m))
     with pytest.raises(ValueError, match="format version 99"):
         load_controller(tmp_path / "v99")
+    # An edited limit is refused like a damaged file (the settings' checksum).
+    m = json.loads((art / MANIFEST_FILE).read_text())
+    m["limits"]["amplitude_ma"] = [0.0, 3.5]
+    shutil.copytree(art, tmp_path / "edited")
+    (tmp_path / "edited" / MANIFEST_FILE).write_text(json.dumps(m))
+    with pytest.raises(ValueError, match="settings checksum mismatch"):
+        load_controller(tmp_path / "edited")
     # The policy alone loads from a controller export too.
     assert load_policy(art).obs_dim == load_controller(art).obs_dim

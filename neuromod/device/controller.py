@@ -15,11 +15,12 @@ An export directory holds:
 - ``manifest.json``: format and version, versions, the source run and checkpoint, the
   stimulation limits (every field), the shield's settings and the command before the first
   period, the control period, the observation layout, the sha256 of both files and every
-  array's name, shape and dtype; after :func:`neuromod.device.verify.verify_export`, the
-  equality check's figures.
+  array's name, shape and dtype, and ``settings_sha256`` over the settings the runtime reads
+  from the manifest; after :func:`neuromod.device.export.export_controller`'s check, its
+  figures (``verification``).
 
-:func:`load_controller` checks the format, the version and both checksums, rebuilds the
-limits (so a changed limit fails their validation) and returns one patient's
+:func:`load_controller` checks the format, the version, both files' checksums and the
+settings' checksum, rebuilds the limits (so a changed limit fails their validation) and returns one patient's
 :class:`~neuromod.device.runtime.DeviceController`. Loading imports numpy, the standard
 library and ``safety``'s numpy-only modules; exporting reads a run, so it needs the
 training stack (torch, gymnasium), imported when called.
@@ -205,8 +206,26 @@ def write_controller(
         },
         "arrays": {POLICY_FILE: _meta(pol), CONTROLLER_FILE: _meta(ctl)},
     }
+    manifest["settings_sha256"] = settings_sha256(manifest)
     write_manifest(out, manifest)
     return out
+
+
+SETTINGS_KEYS = (
+    "dt_s", "samples_per_period", "patient_ids", "n_channels", "limits", "shield",
+    "observation", "obs_dim",
+)  # fmt: skip
+"""The manifest's entries the runtime reads: ``settings_sha256`` covers them, so an edited
+limit or shield setting is refused at load like a damaged file."""
+
+
+def settings_sha256(manifest: dict[str, Any]) -> str:
+    """sha256 of the canonical JSON of the manifest's :data:`SETTINGS_KEYS`."""
+    import hashlib
+
+    data = {k: manifest.get(k) for k in SETTINGS_KEYS}
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def write_manifest(out: Path, manifest: dict[str, Any]) -> None:
@@ -232,6 +251,11 @@ def read_controller_manifest(art_dir: str | Path) -> dict[str, Any]:
         raise ValueError(
             f"{path}: format version {manifest.get('format_version')!r} is unknown "
             f"(this runtime reads version {CONTROLLER_FORMAT_VERSION})"
+        )
+    if manifest.get("settings_sha256") != settings_sha256(manifest):
+        raise ValueError(
+            f"{path}: settings checksum mismatch (limits, shield, timing or observation "
+            "layout changed after export): export the run again instead of editing them"
         )
     return manifest
 

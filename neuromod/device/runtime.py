@@ -336,7 +336,7 @@ class DeviceController:
         filter2(rh, self._rh_const, x, None, self._rh_gate, self._rh_max_rej)
         self.level, self.level_var = lvl[0], lvl[2]
         self.amplitude = float(np.hypot(rh[0], rh[1]))
-        self.phase = math.atan2(rh[1], rh[0])
+        self.phase = float(np.arctan2(rh[1], rh[0]))  # numpy's, as the stack (not math's)
         # 2. Detect, blanked while stimulation is on.
         det = None
         if self.detector is not None:
