@@ -7,14 +7,15 @@ Per scenario: one held-out patient of the scenario's evaluation cohort (its cali
 64x64 tanh policy behind its normaliser (``LearnedController``, float64, its default), the
 artifact written by :func:`neuromod.device.controller.write_controller` and one recorded
 evaluation episode of ``--steps`` periods (the training stack closed loop: measured
-biomarker, sensed LFP, the commands the patient received). Then, on that recording, both
-chains run open loop with the recorded command as the period's applied amplitude:
+biomarker, sensed LFP, the commands the patient received). Then, on that recording, the
+two chains, each period with the recorded command as what was applied:
 
 - the **training stack**: ``Estimator.update``, the seizure detector where the scenario has
   one (``PatientLoop._detect``), ``PatientLoop.observation``, ``LearnedController.act``
   (torch, no grad, one thread) and ``safety.Shield.project`` from the applied command;
-- the **runtime**: ``DeviceController.step(z, lfp, applied=...)``, the same five stages
-  (numpy and the standard library).
+- the **runtime**: ``DeviceController.step(z, lfp)``, the same five stages (numpy and the
+  standard library), closed loop on the recorded inputs: its commands are the recorded ones
+  (to rounding, the replay's figure below), so both chains see the same applied amplitudes.
 
 Each period is timed with ``time.perf_counter_ns``; the two chains alternate in blocks of
 500 periods (so both see the same machine), after 500 periods of warm-up each. Beside them,
@@ -136,7 +137,7 @@ def one(name: str, steps: int, seed: int, calibration_s: float) -> dict:
             t_stack.append(clock() - t0)
         for t in range(start, min(start + BLOCK, n)):
             t0 = clock()
-            rt.step(zl[t], lfpl[t], applied=applied[t])
+            rt.step(zl[t], lfpl[t])  # closed loop: its commands are the recorded ones
             t_rt.append(clock() - t0)
     env.close()
     a, b = np.array(t_stack[BLOCK:]) / 1e3, np.array(t_rt[BLOCK:]) / 1e3

@@ -181,6 +181,42 @@ def test_project_values_is_project_command_for_command(which, data):
     assert ok["total"] == 0, ok
 
 
+# ---- the rhythm filter's specialised step ---------------------------------------------------
+samples = st.one_of(
+    st.floats(-50.0, 50.0),
+    st.sampled_from([math.nan, 400.0, -400.0, 0.0]),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.floats(0.8, 0.999),
+    st.floats(2.0, 60.0),
+    st.floats(1e-3, 10.0),
+    st.floats(1e-3, 10.0),
+    st.integers(0, 4),
+    st.lists(st.lists(samples, min_size=1, max_size=12), min_size=1, max_size=30),
+)
+def test_the_oscillator_step_is_the_general_step_bit_for_bit(a, f0, q, r, max_rej, blocks):
+    """``filter2_oscillator`` (the runtime's rhythm step) leaves the state, the rejection
+    and the missing counts exactly where ``filter2`` does: gated samples, forced
+    re-acquisitions (few rejections allowed in a row), dropouts."""
+    from neuromod.device.kalman import filter2, filter2_oscillator, is_oscillator
+    from neuromod.estimation import OscillatorModel
+
+    osc = OscillatorModel(np.array([f0]), 500.0, np.array([a]), np.array([q]), np.array([r]))
+    F, H, Q, R = osc.state_space()
+    const = [*F[0].ravel().tolist(), *Q[0].ravel().tolist(), *H[0].tolist(), float(R[0])]
+    assert is_oscillator(const)
+    v0 = q / max(1 - a * a, 1e-6)
+    s1, s2 = [0.0, 0.0, v0, 0.0, 0.0, v0, 0], [0.0, 0.0, v0, 0.0, 0.0, v0, 0]
+    gate = 15.136705226623606
+    for zs in blocks:
+        rej1, miss1, _ = filter2(s1, const, zs, None, gate, max_rej)
+        rej2, miss2 = filter2_oscillator(s2, const, zs, gate, max_rej)
+        assert s1 == s2 and rej1 == rej2 and miss1 == miss2
+
+
 # ---- whatever the inputs, the command stays inside the limits ------------------------------
 @pytest.fixture(scope="module")
 def quickstart_art(tmp_path_factory):

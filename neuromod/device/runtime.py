@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from neuromod.device.kalman import filter2
+from neuromod.device.kalman import filter2, filter2_oscillator, is_oscillator
 from neuromod.device.policy import NumpyPolicy
 from safety.limits import StimulationLimits
 from safety.shield import Shield
@@ -231,6 +231,7 @@ class DeviceController:
             raise ValueError(f"level_B must be (2, 1 + q), got {B.shape}")
         self._B = np.ascontiguousarray(B[None])  # (1, 2, 1 + q): numpy's product, as the stack
         self._inputs = np.zeros((1, B.shape[1], 1))
+        self._inp_flat = self._inputs.reshape(-1)  # a view
         self._bu = np.empty((1, 2, 1))
         self._bu_flat = self._bu.reshape(2)  # a view: [b0, b1] of B [1, u_t, ...]
         # The rhythm filter.
@@ -239,6 +240,7 @@ class DeviceController:
         self._rh_p0 = [float(v) for v in np.asarray(params["rhythm_P0"], float).reshape(4)]
         self._rh_gate = _gate(params["rhythm_gate"])
         self._rh_max_rej = int(params["rhythm_max_rejections"])
+        self._rh_osc = is_oscillator(self._rh_const)  # the specialised step (bit for bit)
         self.level_off = float(params["level_off"])
         self.rhythm_off = float(params["rhythm_off"])
         self.detector = _Detector(params) if "det_sos" in params else None
@@ -253,6 +255,7 @@ class DeviceController:
         self._obs32 = np.zeros((1, self.obs_dim), np.float32)
         self._obs64 = np.zeros((1, self.obs_dim), np.float64)
         self._proposal = np.zeros((1, c))
+        self._obs64_row, self._proposal_row = self._obs64[0], self._proposal[0]  # views
         self.command = np.zeros(c)
         self._used: list = []
         self.policy.reset(1)
@@ -315,9 +318,11 @@ class DeviceController:
             )
         # 1. Estimate. The level filter's input [1, u_t, u_{t-1}, ...], u the total applied.
         u_tot = sum(applied) if c < SUM_IN_ORDER_MAX else float(np.add.reduce(applied))
+        f = self._inp_flat  # [1, u_t, u_{t-1}, ...]: shifted by one entry
+        for j in range(len(f) - 1, 1, -1):
+            f[j] = f[j - 1]
+        f[1] = u_tot
         inp = self._inputs
-        inp[0, 2:, 0] = inp[0, 1:-1, 0]
-        inp[0, 1, 0] = u_tot
         np.matmul(self._B, inp, out=self._bu)
         used = self._used
         used.clear()
@@ -333,7 +338,16 @@ class DeviceController:
         )
         self.used_biomarker = used[0]
         rh = self._rh
-        filter2(rh, self._rh_const, x, None, self._rh_gate, self._rh_max_rej)
+        if self._rh_osc:
+            saved = rh[:]
+            filter2_oscillator(rh, self._rh_const, x, self._rh_gate, self._rh_max_rej)
+            if not math.isfinite(rh[0] + rh[1] + rh[2] + rh[3] + rh[4] + rh[5]):
+                # A state driven non-finite (an absurd LFP value forced through the gate):
+                # redo the period with the general step, whose inf * 0 = NaN it then shares.
+                rh[:] = saved
+                filter2(rh, self._rh_const, x, None, self._rh_gate, self._rh_max_rej)
+        else:
+            filter2(rh, self._rh_const, x, None, self._rh_gate, self._rh_max_rej)
         self.level, self.level_var = lvl[0], lvl[2]
         self.amplitude = float(np.hypot(rh[0], rh[1]))
         self.phase = float(np.arctan2(rh[1], rh[0]))  # numpy's, as the stack (not math's)
@@ -359,10 +373,10 @@ class DeviceController:
                 o[6 + c + j] = _bounded(v)
         # 4. Act (float32 observation, widened exactly).
         np.copyto(self._obs64, self._obs32)
-        self.policy.act_row(self._obs64[0], self._proposal[0])
+        self.policy.act_row(self._obs64_row, self._proposal_row)
         # 5. Shield, from the previous command.
         u, self.fallback, self.override = self.shield.project_values(
-            self._proposal[0].tolist(), self._prev
+            self._proposal_row.tolist(), self._prev
         )
         cmd = self.command
         for j in range(c):
