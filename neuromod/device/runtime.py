@@ -7,8 +7,10 @@ one patient and runs the loop a stimulator runs, in the training stack's order:
 1. **Estimate** from the period's measured biomarker ``z`` and sensed LFP: the level filter
    (ARX(2, q) in companion form, input ``B [1, u_t, ..., u_{t-q+1}]`` with ``u`` the total
    amplitude applied during the period) and the rhythm filter (the damped oscillator, one
-   step per LFP sample), both :func:`neuromod.device.kalman.filter2` with their innovation
-   gates (:mod:`neuromod.estimation`).
+   step per LFP sample), both the training stack's own step
+   (:func:`neuromod.device.kalman.filter2`; for the rhythm its bit-identical specialisation
+   :func:`~neuromod.device.kalman.filter2_oscillator`) with their innovation gates
+   (:mod:`neuromod.estimation`).
 2. **Detect** (where the run had a seizure detector): the band-pass run on, sample and hold
    through dropouts, blanked (the period's LFP read as missing) in a period with stimulation
    on; line length, area and band power over the last window against the calibrated
@@ -33,8 +35,9 @@ to the rounding of the policy's matrix products (measured: about 1e-15 mA; promi
 mA, ``tests/test_device_runtime.py``).
 
 Memory: every array is allocated at construction; a period allocates only short-lived Python
-floats and lists that it frees before it returns (``tracemalloc``: nothing retained, a
-transient peak of a few kB that does not grow with the number of periods). See
+floats and lists that it frees before it returns (``tracemalloc``: under 256 B retained,
+tracemalloc's own bookkeeping, and a transient peak of about 2 kB that does not grow with the
+number of periods). See
 ``docs/device.md`` for the artifact and how to port this loop.
 """
 
