@@ -118,7 +118,7 @@ def export_controller_cmd(
     if not scen.is_file():
         fail(f"{scen}: no such file (allowed: a run directory that `neuromod run` wrote)")
     from neuromod.device.controller import ExportError
-    from neuromod.device.export import export_controller, run_checkpoint
+    from neuromod.device.export import check_target, export_controller, run_checkpoint
 
     s = _load(str(scen))
     if s.is_walker:
@@ -131,13 +131,10 @@ def export_controller_cmd(
         fail(str(e))
     _check_checkpoint(ckpt, s, "--checkpoint" if checkpoint is not None else str(run_dir))
     target = out if out is not None else run_dir / "export" / "controller"
-    if target.exists() and not target.is_dir():
-        fail(f"--out: {target}: not a directory")
-    if target.exists() and any(target.iterdir()):
-        if not overwrite:
-            fail(f"--out: {target}: not empty (allowed: a new or empty directory, or --overwrite)")
-        if not (target / "manifest.json").is_file():
-            fail(f"--out: {target}: not an earlier export (no manifest.json), not replaced")
+    try:
+        check_target(target, overwrite)
+    except ExportError as e:
+        fail(f"--out: {e}")
     created = _writable_dir(target, "--out" if out is not None else None)
     try:
         manifest = export_controller(

@@ -11,6 +11,8 @@ nor gymnasium nor cvxpy nor scipy.
 from __future__ import annotations
 
 from neuromod.device.artifact import (
+    CONTROLLER_FORMAT,
+    CONTROLLER_FORMAT_VERSION,
     FORMAT,
     FORMAT_VERSION,
     MANIFEST_FILE,
@@ -21,8 +23,6 @@ from neuromod.device.artifact import (
 )
 from neuromod.device.controller import (
     CONTROLLER_FILE,
-    CONTROLLER_FORMAT,
-    CONTROLLER_FORMAT_VERSION,
     ExportError,
     load_controller,
     read_controller_manifest,

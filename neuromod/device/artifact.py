@@ -92,7 +92,7 @@ def policy_arrays(controller: LearnedController) -> dict[str, np.ndarray]:
     arrays["low"] = np.asarray(controller._low).copy()
     arrays["range"] = np.asarray(controller._range).copy()
     arrays["high"] = np.asarray(controller._high).copy()
-    arrays["precision"] = np.array(str(getattr(controller, "precision", "float32")))
+    arrays["precision"] = np.array(str(controller.precision))
     if controller.obs_mean is not None:
         arrays["obs_mean"] = np.array(controller.obs_mean, dtype=np.float64)
         arrays["obs_var"] = np.array(controller.obs_var, dtype=np.float64)
@@ -133,25 +133,31 @@ def export_policy(controller: LearnedController, out_dir: str | Path, *, source:
     return out
 
 
-CONTROLLER_FORMATS = {FORMAT: FORMAT_VERSION, "neuromod-device-controller": 1}
-"""The manifests :func:`load_policy` reads: a policy export, or a whole controller's
-(:mod:`neuromod.device.controller`), whose ``policy.npz`` is the same file."""
+CONTROLLER_FORMAT = "neuromod-device-controller"
+CONTROLLER_FORMAT_VERSION = 1
+"""A whole controller's export (:mod:`neuromod.device.controller`), whose ``policy.npz`` is
+the same file as a policy export's."""
+FORMATS = {FORMAT: FORMAT_VERSION, CONTROLLER_FORMAT: CONTROLLER_FORMAT_VERSION}
+"""The manifests this runtime reads, each with the one version it reads."""
 
 
-def read_manifest(art_dir: str | Path) -> dict[str, Any]:
-    """The manifest, checked for its format and version (one-line ValueError otherwise)."""
+def read_manifest(art_dir: str | Path, formats: tuple[str, ...] = tuple(FORMATS)) -> dict[str, Any]:
+    """The manifest, checked for its format (one of ``formats``) and that format's version
+    (one-line ValueError otherwise)."""
     path = Path(art_dir) / MANIFEST_FILE
     try:
         manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file (allowed: an export directory)") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not a manifest (not JSON: {e.msg})") from None
     fmt = manifest.get("format") if isinstance(manifest, dict) else None
-    if fmt not in CONTROLLER_FORMATS:
-        raise ValueError(f"{path}: not a {FORMAT} manifest")
-    if manifest.get("format_version") != CONTROLLER_FORMATS[fmt]:
+    if fmt not in formats:
+        raise ValueError(f"{path}: not a {' or '.join(formats)} manifest")
+    if manifest.get("format_version") != FORMATS[fmt]:
         raise ValueError(
             f"{path}: format version {manifest.get('format_version')!r} is unknown "
-            f"(this runtime reads version {CONTROLLER_FORMATS[fmt]})"
+            f"(this runtime reads version {FORMATS[fmt]})"
         )
     return manifest
 

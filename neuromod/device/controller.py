@@ -36,6 +36,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from neuromod.device.artifact import (
+    CONTROLLER_FORMAT,
+    CONTROLLER_FORMAT_VERSION,
     MANIFEST_FILE,
     POLICY_FILE,
     _sha256,
@@ -43,14 +45,13 @@ from neuromod.device.artifact import (
     policy_arrays,
     policy_from_arrays,
     read_arrays,
+    read_manifest,
 )
 from neuromod.device.runtime import DeviceController
 
 if TYPE_CHECKING:
     from neuromod.loop import PatientLoop
 
-CONTROLLER_FORMAT = "neuromod-device-controller"
-CONTROLLER_FORMAT_VERSION = 1
 CONTROLLER_FILE = "controller.npz"
 OBSERVATION_BASE = ("level", "level_sd", "rhythm_amplitude", "phase_cos", "phase_sin")
 """The observation's first entries; then ``applied_<c>`` per channel, ``biomarker_used``,
@@ -235,23 +236,10 @@ def write_manifest(out: Path, manifest: dict[str, Any]) -> None:
 
 
 def read_controller_manifest(art_dir: str | Path) -> dict[str, Any]:
-    """The controller's manifest, checked for its format and version (one-line ValueError)."""
+    """The controller's manifest, checked for its format, its version and its settings'
+    checksum (one-line ValueError)."""
+    manifest = read_manifest(art_dir, (CONTROLLER_FORMAT,))
     path = Path(art_dir) / MANIFEST_FILE
-    try:
-        manifest = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(
-            f"{path}: no such file (allowed: an export-controller directory)"
-        ) from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not a manifest (not JSON: {e.msg})") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != CONTROLLER_FORMAT:
-        raise ValueError(f"{path}: not a {CONTROLLER_FORMAT} manifest")
-    if manifest.get("format_version") != CONTROLLER_FORMAT_VERSION:
-        raise ValueError(
-            f"{path}: format version {manifest.get('format_version')!r} is unknown "
-            f"(this runtime reads version {CONTROLLER_FORMAT_VERSION})"
-        )
     if manifest.get("settings_sha256") != settings_sha256(manifest):
         raise ValueError(
             f"{path}: settings checksum mismatch (limits, shield, timing or observation "

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from neuromod.device.artifact import MANIFEST_FILE
 from neuromod.device.controller import (
     ExportError,
     load_controller,
@@ -42,6 +43,20 @@ def _shield_wrapper(env: Any) -> Any:
             return e
         e = getattr(e, "env", None)
     raise ExportError("the env has no shield wrapper to take the limits' settings from")
+
+
+def check_target(out: Path, overwrite: bool) -> None:
+    """ExportError unless ``out`` can take the export: new, an empty directory, or (with
+    ``overwrite``) an earlier export (a directory holding a ``manifest.json``)."""
+    if out.exists() and not out.is_dir():
+        raise ExportError(f"{out}: not a directory")
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise ExportError(
+                f"{out}: not empty (allowed: a new or empty directory, or --overwrite)"
+            )
+        if not (out / MANIFEST_FILE).is_file():
+            raise ExportError(f"{out}: not an earlier export (no {MANIFEST_FILE}), not replaced")
 
 
 def run_checkpoint(run_dir: Path, s: Any) -> Path:
@@ -170,11 +185,7 @@ def export_controller(
             f"{scen}: a walker task; the device runtime is for neuromodulation scenarios"
         )
     ck = Path(checkpoint) if checkpoint is not None else run_checkpoint(run_dir, s)
-    if out.exists() and any(out.iterdir()):
-        if not overwrite:
-            raise ExportError(f"{out}: not empty (give --overwrite to replace an earlier export)")
-        if not (out / "manifest.json").is_file():
-            raise ExportError(f"{out}: not an earlier export (no manifest.json); not replaced")
+    check_target(out, overwrite)
     ctrl = LearnedController.from_checkpoint(ck)
     # Written beside the target and moved there once complete: an earlier export is
     # replaced only by a finished, checked one, and a killed export leaves no half.

@@ -40,6 +40,28 @@ STD_EPS = 1e-8
 """The normaliser's variance floor, as :class:`LearnedController` adds it."""
 
 
+def _squash_to_box(
+    squash: str,
+    x: np.ndarray,
+    out: np.ndarray,
+    one: np.ndarray,
+    neg_one: np.ndarray,
+    half_range: np.ndarray,
+    low: np.ndarray,
+) -> np.ndarray:
+    """float64: ``out = low + (f(x) + 1) * half_range`` with f = tanh or clip to [-1, 1]
+    (``x`` squashed in place); ``half_range`` = 0.5 (high - low)."""
+    if squash == "tanh":
+        np.tanh(x, out=x)
+    else:
+        np.maximum(x, neg_one, out=x)
+        np.minimum(x, one, out=x)
+    np.add(x, one, out=out)
+    np.multiply(out, half_range, out=out)
+    np.add(low, out, out=out)
+    return out
+
+
 class NumpyPolicy:
     """``(n, obs_dim)`` float64 observations -> ``(n, n_channels)`` float64 amplitudes, mA.
 
@@ -129,7 +151,6 @@ class NumpyPolicy:
             "lo": np.array(-self.obs_clip, f64),
             "hi": np.array(self.obs_clip, f64),
             "one64": np.array(1.0, f64),
-            "half64": np.array(0.5, f64),
             "zero64": np.array(0.0, f64),
             "neg_one64": np.array(-1.0, f64),
         }
@@ -161,7 +182,7 @@ class NumpyPolicy:
                 "h64": [np.empty((n, w.shape[1]), np.float64) for w in self.weights],
                 "bias64": [rows(b) for b in self._b64],
                 "low64": rows(self._low64),
-                "range64": rows(self._range64),
+                "half_range64": rows(0.5 * self._range64),
                 "norm": np.empty((n, self.obs_dim), np.float64),
                 "x": np.empty((n, self.obs_dim), np.float32),
                 "h": [np.empty((n, w.shape[1]), np.float32) for w in self.weights],
@@ -211,17 +232,11 @@ class NumpyPolicy:
                 np.maximum(x, c["zero64"], out=x)
             else:  # SIGMOID_TANH and TANH: the same function
                 np.tanh(x, out=x)
-        if self.squash == "tanh":
-            np.tanh(x, out=x)
-        else:
-            np.maximum(x, c["neg_one64"], out=x)
-            np.minimum(x, c["one64"], out=x)
-        # low + (f + 1) * 0.5 * (high - low), left to right, as the controller.
-        np.add(x, c["one64"], out=out)
-        np.multiply(out, c["half64"], out=out)
-        np.multiply(out, b["range64"], out=out)
-        np.add(b["low64"], out, out=out)
-        return out
+        # low + (f + 1) * 0.5 * (high - low), as the controller ((f + 1) * (0.5 (high - low))
+        # is the same float: halving is exact).
+        return _squash_to_box(
+            self.squash, x, out, c["one64"], c["neg_one64"], b["half_range64"], b["low64"]
+        )
 
     def _forward(self, obs: np.ndarray, out: np.ndarray, b: dict[str, Any]) -> np.ndarray:
         c = self._c
@@ -303,15 +318,9 @@ class NumpyPolicy:
                     np.tanh(hv, out=hv)
             x = h
         # x: the last layer's output (no trailing 1).
-        if self.squash == "tanh":
-            np.tanh(x, out=x)
-        else:
-            np.maximum(x, r["neg_one"], out=x)
-            np.minimum(x, r["one"], out=x)
-        np.add(x, r["one"], out=out)
-        np.multiply(out, r["half_range"], out=out)
-        np.add(r["low"], out, out=out)
-        return out
+        return _squash_to_box(
+            self.squash, x, out, r["one"], r["neg_one"], r["half_range"], r["low"]
+        )
 
     def _row_buffers(self) -> dict[str, Any]:
         layers, acts = [], None

@@ -357,8 +357,8 @@ class DeviceController:
         # 2. Detect, blanked while stimulation is on.
         det = None
         if self.detector is not None:
-            on = (sum(applied) if c < SUM_IN_ORDER_MAX else float(np.add.reduce(applied))) > 0
-            det = self.detector.step([math.nan] * len(x) if on else x)
+            # The same sum as the estimate's input (the stack sums the same row twice).
+            det = self.detector.step([math.nan] * len(x) if u_tot > 0 else x)
         # 3. Observe.
         off = self.level_off
         o = self._obs32[0]
