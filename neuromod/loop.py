@@ -83,6 +83,10 @@ class PatientLoop:
     """The on-threshold of the ``stimulation`` cost channel (None: no such channel)."""
     cost_names: tuple[str, ...] = COST_NAMES
     """The cost channels, in ``cost``'s column order."""
+    program = None
+    """Each patient's :class:`~neuromod.programming.Program` (None: cohort programming, one
+    setting for all). Set by :meth:`set_program`; the observation then ends with each
+    patient's programmed window (lower and upper limit per channel, mA)."""
 
     def __init__(
         self,
@@ -229,7 +233,36 @@ class PatientLoop:
     # ---- the loop ----------------------------------------------------------------------
     @property
     def obs_dim(self) -> int:
-        return 6 + self.limits.n_channels + self.detector_obs_dim
+        return 6 + self.limits.n_channels + self.detector_obs_dim + self.program_obs_dim
+
+    @property
+    def program_obs_dim(self) -> int:
+        """Observation entries the program adds: its lower and upper limit per channel."""
+        return 0 if self.program is None else 2 * self.limits.n_channels
+
+    @property
+    def program_obs_index(self) -> int | None:
+        """Where the programmed window starts in the observation (None: no program): the
+        lower limits at ``[i, i + C)``, the upper limits at ``[i + C, i + 2C)``, in mA."""
+        return None if self.program is None else 6 + self.limits.n_channels + self.detector_obs_dim
+
+    def set_program(self, program) -> None:
+        """Give the patients their programs (a :class:`~neuromod.programming.Program` with
+        one row per patient, in this loop's order; None: none)."""
+        if program is not None:
+            if list(program.patient_ids) != list(self.ids):
+                raise ValueError(
+                    f"the program is for patients {program.patient_ids}, the loop holds {self.ids}"
+                )
+            if program.upper_ma.shape != (self.n, self.limits.n_channels):
+                raise ValueError(
+                    f"the program's window has shape {program.upper_ma.shape}, "
+                    f"expected {(self.n, self.limits.n_channels)}"
+                )
+            self._program_obs = np.concatenate(
+                [np.asarray(program.lower_ma, float), np.asarray(program.upper_ma, float)], axis=1
+            )
+        self.program = program
 
     @property
     def detector_obs_dim(self) -> int:
@@ -315,6 +348,7 @@ class PatientLoop:
                 self.applied / np.maximum(self.limits.upper_ma, 1e-9),
                 e.used_biomarker.astype(float)[:, None],
                 *([] if self.detector is None else [self._det_obs]),
+                *([] if self.program is None else [self._program_obs]),
             ],
             axis=1,
         )
@@ -340,6 +374,8 @@ class PatientLoop:
         ]
         if self.detector is not None:
             vals.extend(float(v) for v in self._det_obs[0])
+        if self.program is not None:
+            vals.extend(float(v) for v in self._program_obs[0])
         return np.array([[_bounded(v) for v in vals]], dtype=np.float32)
 
 

@@ -337,11 +337,17 @@ def replay(
     lfp_channel: str | None = None,
     checkpoint: Path | None = None,
     report: bool = True,
+    program: Any = None,
 ) -> ReplayResult:
     """Replay ``recording`` (a path :func:`neuromod.data.read_recording` reads) through the
     device side of scenario ``s`` (a :class:`neuromod.scenario.Scenario`) and write the run
     directory ``out_dir`` (see ``docs/replay.md``). :class:`ReplayError` for a walker
-    scenario, a recording without an LFP channel or one too short."""
+    scenario, a recording without an LFP channel or one too short.
+
+    ``program``: the recorded patient's :class:`~neuromod.programming.Program` (one row):
+    the shield enforces its upper limit, the clinical controllers take their settings from
+    it and the observation carries its window, as in a programmed run (a learned policy
+    trained on a programmed cohort needs it)."""
     from neuromod.controllers import LEARNED, make_controller
     from neuromod.runner import (
         _clean,
@@ -402,6 +408,13 @@ def replay(
         patient, limits=limits, calibration_s=calib_s, delivered_ma=delivered, detector=detector
     )
     apply_estimator_settings(loop, s)
+    if program is not None:
+        if program.n_channels != limits.n_channels:
+            raise ReplayError(
+                f"--program: {program.n_channels} channel(s), the scenario's limits have "
+                f"{limits.n_channels}"
+            )
+        loop.set_program(program)
     patient.start_period = n_cal
     steps = n_periods - n_cal - 1  # the reset consumes the first replayed period
 
@@ -410,8 +423,10 @@ def replay(
     teed_cdbs = float(limits.teed_uj_per_s(ref))
     amp_cdbs = float(np.sum(ref)) if np.sum(ref) > 0 else 1.0
     stim_on_ma = STIM_ON_FRACTION * float(np.max(ref))
-    shield = Shield(limits, dt)
+    shield = Shield(limits, dt, window_upper_ma=None if program is None else program.upper_ma)
     safe = np.asarray(limits.safe_default, dtype=float).reshape(1, -1)
+    if program is not None:  # the fallback's target, inside the programmed window
+        safe = np.minimum(safe, program.upper_ma)
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -434,7 +449,13 @@ def replay(
                 limits=limits,
                 dt_s=dt,
                 checkpoint=ckpt if name == LEARNED else None,
+                program=program,
             )
+            if (getattr(ctrl, "action_map", None) is not None) and program is None:
+                raise ReplayError(
+                    "the checkpoint's policy was trained on programmed patients (its actions "
+                    "are fractions of each window): give the patient's program (--program)"
+                )
             obs = loop.reset(seed=0)
             ctrl.reset(1)
             prev = safe.copy()
@@ -510,6 +531,7 @@ def replay(
     summary: dict[str, Any] = {
         "schema": 1,
         "command": "replay",
+        "programming": None if program is None else program.record(0),
         "outcome_observed": False,
         "outcome_note": OUTCOME_NOT_OBSERVED,
         "scenario": s.name,

@@ -45,6 +45,7 @@ from neuromod.controllers.baselines import (
     ResponsiveParams,
     SingleThresholdParams,
 )
+from neuromod.programming import ProgrammingConfig
 from neuromod.tomlio import dumps_toml
 
 NEUROMOD_MODELS = ("pavlides", "kuramoto", "epileptor", "linear")
@@ -363,6 +364,8 @@ class Scenario(_Strict):
     compare: Compare = Compare()
     baselines: Baselines = Baselines()
     outputs: Outputs = Outputs()
+    programming: ProgrammingConfig = ProgrammingConfig()
+    """How each patient is programmed before evaluation (:mod:`neuromod.programming`)."""
     walker: Walker | None = None
 
     # ---- derived -----------------------------------------------------------------------
@@ -473,7 +476,15 @@ class Scenario(_Strict):
         """The scenario as TOML (None values left out: they mean "the default")."""
         data = self.model_dump(mode="json")
         if self.is_walker:  # sections that do not apply to walkers stay out
-            for sec in ("sensor", "estimator", "detector", "limits", "objective", "baselines"):
+            for sec in (
+                "sensor",
+                "estimator",
+                "detector",
+                "limits",
+                "objective",
+                "baselines",
+                "programming",
+            ):
                 data.pop(sec, None)
         return dumps_toml(data)
 
@@ -642,7 +653,15 @@ def _semantic_problems(s: Scenario, limits: Any) -> list[Problem]:
     walker = s.is_walker
     fields = s.model_fields_set
     if walker:
-        for sec in ("sensor", "estimator", "detector", "limits", "objective", "baselines"):
+        for sec in (
+            "sensor",
+            "estimator",
+            "detector",
+            "limits",
+            "objective",
+            "baselines",
+            "programming",
+        ):
             if sec in fields:
                 out.append(Problem(sec, "does not apply to walker tasks (allowed: leave it out)"))
         for k in ("energy", "side_effect", "over_suppression", "stimulations_per_hour"):

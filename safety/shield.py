@@ -25,6 +25,14 @@ then ramps: the ramp box is clipped into the window (so a command far outside it
 nearest edge at once), and if the ramp floors alone would break the cap they are lowered in
 proportion until the cap holds.
 
+Programmed windows. A stimulator also enforces each patient's programmed amplitude limits
+(``window_upper_ma=``, one row per env: the top a clinician programmed below the patient's
+side-effect threshold, :mod:`neuromod.programming`). The window's top is then
+``min(a_max, programmed top)`` row by row; everything above holds with it, the safe default
+lowered into each row's window. A proposal above the programmed top is projected to it like
+any other, and recorded (reason ``projection``, constraint ``amplitude_max``); a previous
+command above it falls to it at once (``window_over_ramp_down``).
+
 Nothing leaves unchecked: every output is verified against every bound; a non-finite
 proposal, a solver exception, a bad status or an output that breaks a bound yields the
 fallback command (the projection of the fallback target, which is feasible by construction),
@@ -140,7 +148,8 @@ class Interventions:
     window_lower: np.ndarray
     """(C,): the bottom of each amplitude window."""
     window_upper: np.ndarray
-    """(C,): the effective top of each window (charge bounds included)."""
+    """(C,) or, with programmed windows, (n, C): the effective top of each window (charge
+    bounds and the programmed top included)."""
     total_ma: float
     fallback: np.ndarray
     """(n,) int: a :class:`Fallback` code per env (0: none)."""
@@ -348,7 +357,29 @@ def _as_commands(name: str, value: object) -> np.ndarray:
         raise TypeError(f"{name}: {value!r} is not allowed (allowed: real numbers in mA)") from None
 
 
-_FIXED = frozenset({"limits", "dt_s", "method", "fallback", "n_channels"})
+_FIXED = frozenset({"limits", "dt_s", "method", "fallback", "n_channels", "n_envs", "programmed"})
+
+
+def _programmed_tops(value: object, amin: np.ndarray, amax: np.ndarray) -> np.ndarray:
+    """``window_upper_ma`` as a checked (n_envs, C) float array: finite, at or above each
+    channel's window bottom (a top below it would leave no command to send)."""
+    c = amin.shape[0]
+    top = _as_commands("window_upper_ma", value)
+    if top.ndim == 1 and top.shape[0] == c:
+        top = top.reshape(1, c)
+    if top.ndim != 2 or top.shape[1] != c or top.shape[0] < 1:
+        raise LimitsError("window_upper_ma", top.shape, f"an array of shape (n_envs, {c}), mA")
+    if not np.isfinite(top).all():
+        raise LimitsError("window_upper_ma", top.tolist(), "finite amplitudes in mA")
+    below = top < amin
+    if below.any():
+        i, j = np.argwhere(below)[0]
+        raise LimitsError(
+            f"window_upper_ma[{i}][{j}]",
+            float(top[i, j]),
+            f">= the window's bottom {float(amin[j]):g} mA",
+        )
+    return np.minimum(top, amax)
 
 
 class Shield:
@@ -368,6 +399,7 @@ class Shield:
         *,
         method: Literal["closed_form", "osqp", "cvxpy"] = "closed_form",
         fallback: Literal["hold", "ramp_to_default"] = "hold",
+        window_upper_ma: object = None,
     ) -> None:
         if not isinstance(limits, StimulationLimits | ActionLimits):
             raise LimitsError("limits", limits, "a StimulationLimits or an ActionLimits")
@@ -385,19 +417,35 @@ class Shield:
         init(self, "n_channels", int(limits.n_channels))
         self._amin = np.array(limits.lower_ma, dtype=float)
         self._amax = np.array(limits.upper_ma, dtype=float)
+        self._default = np.array(limits.safe_default, dtype=float)
+        init(self, "n_envs", None)
+        init(self, "programmed", None)
+        if window_upper_ma is not None:
+            top = _programmed_tops(window_upper_ma, self._amin, self._amax)
+            init(self, "n_envs", int(top.shape[0]))
+            init(self, "programmed", top)
+            top.setflags(write=False)
+            self._amax = np.minimum(self._amax, top)
+            self._default = np.minimum(self._default, self._amax)
         self._up = np.asarray(limits.ramp_up, dtype=float) * self.dt_s
         self._down = np.asarray(limits.ramp_down, dtype=float) * self.dt_s
         self._total = float(limits.total_ma)
         self._sum_amin = float(self._amin.sum())
         # Where the cap is at or above the sum of the window tops it can never bind.
-        self._cap_binds = self._total < float(self._amax.sum())
-        self._default = np.array(limits.safe_default, dtype=float)
+        self._cap_binds = self._total < float(np.max(self._amax.sum(axis=-1)))
         for arr in (self._amin, self._amax, self._up, self._down, self._default):
             arr.setflags(write=False)
         # The same numbers as Python floats, for the one-env path (``_project_one``).
-        self._one = self.n_channels < ONE_ENV_MAX_CHANNELS and method == "closed_form"
+        self._one = (
+            self.n_channels < ONE_ENV_MAX_CHANNELS
+            and method == "closed_form"
+            and self.n_envs in (None, 1)
+        )
+        # (For programmed windows only with one env: a row of them otherwise.)
         self._lists = tuple(
-            np.broadcast_to(x, self._amin.shape).astype(float).tolist()
+            np.atleast_2d(np.broadcast_to(x, np.shape(x)[:-1] + (self.n_channels,)))[0]
+            .astype(float)
+            .tolist()
             for x in (self._amin, self._amax, self._up, self._down, self._default)
         )
         # One solver per thread: an OSQP or cvxpy problem holds its data between solves, so
@@ -513,10 +561,11 @@ class Shield:
             p = p[None, :]
         if prev.ndim == 1:
             prev = prev.reshape(1, -1)
-        shape = (p.shape[0], c)
+        shape = (p.shape[0] if self.n_envs is None else self.n_envs, c)
         if p.shape != shape or prev.shape != shape:
+            rows = "n_envs" if self.n_envs is None else f"{self.n_envs} (the programmed envs)"
             raise ValueError(
-                f"proposed_ma and previous_ma must have shape (n_envs, {c}), "
+                f"proposed_ma and previous_ma must have shape ({rows}, {c}), "
                 f"got {p.shape} and {prev.shape}"
             )
         n = shape[0]
@@ -548,12 +597,8 @@ class Shield:
             bad |= ~ok
         np.minimum(np.maximum(u, lo, out=u), hi, out=u)
         if bad.any():
-            m = int(bad.sum())
-            target = (
-                prev[bad]
-                if self.fallback == "hold"
-                else np.broadcast_to(self._default, (m, self.n_channels))
-            )
+            default = np.broadcast_to(self._default, shape)
+            target = prev[bad] if self.fallback == "hold" else default[bad]
             fb = project_box_halfspace(target, lo[bad], hi[bad], self._total)
             fb = np.minimum(np.maximum(fb, lo[bad]), hi[bad])
             # The fallback is feasible by construction; if rounding ever said otherwise, the

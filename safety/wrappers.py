@@ -138,7 +138,8 @@ def intervention_cost(kind: str, rec, held: np.ndarray | None = None) -> np.ndar
     held = np.zeros(len(rec.fallback), bool) if held is None else held
     if kind == "indicator":
         return (rec.intervened | held).astype(float)
-    diag = float(np.sqrt(np.sum((rec.window_upper - rec.window_lower) ** 2)))
+    # The window's diagonal, per env where the windows are programmed per env.
+    diag = np.sqrt(np.sum(np.atleast_2d(rec.window_upper - rec.window_lower) ** 2, axis=-1))
     d = np.where(np.isfinite(rec.distance), rec.distance, np.finfo(float).max)
     cost = np.where(d <= diag, d, diag + np.log1p(np.maximum(d - diag, 0.0)))
     return cost + ((rec.fallback != 0) | held)

@@ -90,6 +90,27 @@ BAD = [
         GOOD + "[budgets]\nenergy = nan\n",
         "budgets.energy: nan is not allowed (allowed: a finite number",
     ),
+    (
+        "unknown programming mode",
+        GOOD + '[programming]\nmode = "clinic"\n',
+        "programming.mode",
+    ),
+    (
+        "programming step out of range",
+        GOOD + '[programming]\nmode = "per_patient"\nstep_ma = 5.0\n',
+        "programming.step_ma",
+    ),
+    (
+        "programming settle longer than the hold",
+        GOOD + '[programming]\nmode = "per_patient"\nhold_s = 5.0\nsettle_s = 6.0\n',
+        "programming.settle_s",
+    ),
+    (
+        "programming on a walker",
+        'name = "w"\n[patients]\nmodel = "walker2d"\n[learner]\nalgo = "ppo_lag"\n'
+        '[programming]\nmode = "per_patient"\n',
+        "programming",
+    ),
     ("missing file", None, "no such file"),
 ]
 

@@ -34,6 +34,7 @@ from neuromod.device.export import (
     record_episodes,
     replay_recording,
 )
+from neuromod.envs.neuromod_env import action_map
 from neuromod.learn.networks import Actor
 from neuromod.runner.build import make_env
 from neuromod.scenario import load_scenario
@@ -44,6 +45,9 @@ ROOT = Path(__file__).resolve().parents[1]
 OFF_SHIFT = {"epilepsy_rns": 0.0}
 """How far the policy's output is moved down (default 2.0), so each scenario's commands are off
 (0 mA) in some periods and sweep the window in others."""
+PROGRAMMED_SHIFT = {"quickstart": -3.0, "parkinson_beta": -4.0, "epilepsy_rns": 6.0}
+"""The same for the scenarios programmed per patient, whose policies act on fractions of each
+window (their observation carries the window): found so that each is off part of the time."""
 SCENARIOS = ("quickstart", "parkinson_beta", "kuramoto_dbsgym", "epilepsy_rns")
 """Every shipped neuromodulation scenario (the walkers have no stimulator)."""
 
@@ -56,6 +60,10 @@ def _short(name: str):
             "patients": s.patients.model_copy(update={"held_out": 3}),
             "estimator": s.estimator.model_copy(update={"calibration_s": 20.0}),
             "evaluation": s.evaluation.model_copy(update={"episodes": 2, "episode_s": 3.0}),
+            # Short programming holds (where the scenario programs per patient).
+            "programming": s.programming.model_copy(
+                update={"hold_s": 3.0, "record_s": 4.0, "settle_s": 1.0, "report_delay_s": 1.0}
+            ),
         }
     )
 
@@ -68,6 +76,11 @@ def _controller(loop, seed: int = 0, shift: float = 2.0) -> LearnedController:
     torch.manual_seed(seed)
     lim = loop.limits
     low, high = np.asarray(lim.lower_ma, float), np.asarray(lim.upper_ma, float)
+    amap = action_map(loop)
+    if amap is not None:
+        # A programmed cohort: fractions of each patient's window, up to 1.3 so that some
+        # proposals ask for more than the programmed upper limit and the shield projects them.
+        low, high = np.zeros(lim.n_channels), np.full(lim.n_channels, 1.3)
     actor = Actor(loop.obs_dim, low, high, (64, 64), "tanh", -0.5, "clip")
     with torch.no_grad():
         for p in actor.parameters():
@@ -77,7 +90,11 @@ def _controller(loop, seed: int = 0, shift: float = 2.0) -> LearnedController:
     actor.eval()
     rng = np.random.default_rng(seed)
     mean, var = rng.normal(0, 0.3, loop.obs_dim), rng.uniform(0.2, 2.0, loop.obs_dim)
-    return LearnedController(actor, mean, var, 10.0)
+    if amap is not None:  # the window's entries (mA) centred, as a trained normaliser would
+        i, c = loop.program_obs_index, lim.n_channels
+        mean[i : i + c] = loop.program.lower_ma.mean(axis=0)
+        mean[i + c : i + 2 * c] = loop.program.upper_ma.mean(axis=0)
+    return LearnedController(actor, mean, var, 10.0, action_map=amap)
 
 
 @pytest.fixture(scope="module", params=SCENARIOS)
@@ -88,7 +105,8 @@ def exported(request, tmp_path_factory):
     env = make_env(s, "eval")
     try:
         loop = env.unwrapped.loop
-        ctrl = _controller(loop, shift=OFF_SHIFT.get(name, 2.0))
+        shifts = PROGRAMMED_SHIFT if loop.program is not None else OFF_SHIFT
+        ctrl = _controller(loop, shift=shifts.get(name, 2.0))
         w = _shield_wrapper(env)
         art = tmp_path_factory.mktemp(f"device-{name}")
         write_controller(
@@ -258,9 +276,11 @@ def test_the_runtime_never_commands_outside_the_limits(quickstart_art, data):
     spp = ctrl.samples_per_period
     prev = np.asarray(ctrl.limits.safe_default, float)
     cmd = ctrl.reset(data.draw(garbage), data.draw(st.lists(garbage, min_size=spp, max_size=spp)))
+    # The patient's programmed top where the export is programmed (the shipped quickstart).
+    top = None if ctrl.program is None else np.asarray(ctrl.program[1], float)
     for _ in range(data.draw(st.integers(5, 40))):
         assert np.all(np.isfinite(cmd))
-        audit = count_violations(ctrl.limits, ctrl.dt_s, prev[None], cmd[None])
+        audit = count_violations(ctrl.limits, ctrl.dt_s, prev[None], cmd[None], top)
         assert audit["total"] == 0, audit
         prev = cmd.copy()
         report = None
@@ -270,7 +290,7 @@ def test_the_runtime_never_commands_outside_the_limits(quickstart_art, data):
         z = data.draw(garbage)
         lfp = data.draw(st.lists(garbage, min_size=spp, max_size=spp))
         cmd = ctrl.step(z, lfp, applied=report)
-    audit = count_violations(ctrl.limits, ctrl.dt_s, prev[None], cmd[None])
+    audit = count_violations(ctrl.limits, ctrl.dt_s, prev[None], cmd[None], top)
     assert audit["total"] == 0, audit
 
 

@@ -17,6 +17,7 @@ from mcap.reader import make_reader
 from neuromod.telemetry import (
     EPISODE_TOPIC,
     LFP_TOPIC,
+    PROGRAMMING_TOPIC,
     STEP_TOPIC,
     TRAINING_TOPIC,
     RunRecorder,
@@ -87,13 +88,56 @@ def test_logged_steps_episodes_and_updates_read_back_unchanged(tmp_path):
     assert training == {**TRAINING_LINE, "update": 7}
 
 
+def test_the_programming_session_is_logged_hold_by_hold_with_the_program_last(tmp_path):
+    import jsonschema
+
+    from neuromod.programming import Program
+    from neuromod.telemetry.mcap_log import PROGRAMMING_SCHEMA
+
+    holds = [
+        {
+            "phase": "ascend",
+            "channel": 0,
+            "amplitude_ma": a,
+            "biomarker": 1.0 - a / 4,
+            "reported": a > 1,
+        }
+        for a in (0.0, 0.5, 1.0, 1.5)
+    ] + [
+        {
+            "phase": "at_upper",
+            "channel": None,
+            "amplitude_ma": [0.9],
+            "biomarker": 0.7,
+            "reported": False,
+        }
+    ]
+    prog = Program.from_record({"window_ma": [[0.5, 0.9]], "cdbs_ma": [0.75]}, patient_id=4)
+    prog.holds = [holds]
+    with RunRecorder(tmp_path, rerun=False) as rec:
+        rec.log_programming(prog)
+    msgs = [m for t, m in read_mcap(tmp_path / "episodes.mcap") if t == PROGRAMMING_TOPIC]
+    assert [m["hold"] for m in msgs] == list(range(5)) and all(m["patient"] == 4 for m in msgs)
+    for m in msgs:
+        jsonschema.validate(m, PROGRAMMING_SCHEMA)
+    assert "program" not in msgs[0] and msgs[-1]["program"]["window_ma"] == [
+        [0.5, 0.8999999761581421]
+    ]
+
+
 def test_each_mcap_channel_is_json_with_a_json_schema(tmp_path):
     with RunRecorder(tmp_path, rerun=False) as rec:
         _log(rec, "pi", 0, 0, 0)
     with open(tmp_path / "episodes.mcap", "rb") as f:
         summary = make_reader(f).get_summary()
     channels = {c.topic: c for c in summary.channels.values()}
-    assert set(channels) == {STEP_TOPIC, EPISODE_TOPIC, TRAINING_TOPIC, LFP_TOPIC}
+    assert set(channels) == {
+        STEP_TOPIC,
+        EPISODE_TOPIC,
+        TRAINING_TOPIC,
+        LFP_TOPIC,
+        PROGRAMMING_TOPIC,
+    }
     step = next(m for _t, m in read_mcap(tmp_path / "episodes.mcap"))
     for topic, channel in channels.items():
         schema = summary.schemas[channel.schema_id]

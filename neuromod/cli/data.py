@@ -170,6 +170,39 @@ def _remove_new(created: Path | None) -> None:
         shutil.rmtree(created, ignore_errors=True)
 
 
+def _read_program(spec: str):
+    """``--program``: one patient's record (a JSON file) or ``summary.json#ID``; one-line
+    user errors."""
+    import json
+
+    from neuromod.programming import Program
+
+    path, _, pid = spec.partition("#")
+    try:
+        data = json.loads(Path(path).read_text())
+    except OSError as e:
+        fail(f"--program: {path}: {e.strerror or e}")
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        fail(f"--program: {path}: not JSON ({e})")
+    if pid:
+        patients = (
+            ((data.get("programming") or {}).get("patients")) if isinstance(data, dict) else None
+        )
+        if not patients:
+            fail(
+                f"--program: {path}: no programming.patients (allowed: a programmed run's summary.json)"
+            )
+        ids = [p.get("patient") for p in patients]
+        try:
+            data = patients[ids.index(int(pid))]
+        except ValueError:
+            fail(f"--program: patient {pid!r} is not in {path} (allowed: one of {ids})")
+    try:
+        return Program.from_record(data)
+    except ValueError as e:
+        fail(f"--program: {path}: {e}")
+
+
 def replay_cmd(
     recording: Annotated[
         Path,
@@ -196,6 +229,15 @@ def replay_cmd(
         Path | None,
         _checkpoint_option("A learner checkpoint, to replay 'learned' too."),
     ] = None,
+    program: Annotated[
+        str | None,
+        typer.Option(
+            "--program",
+            help="The recorded patient's program: a JSON file holding one patient's record "
+            "(window_ma, cdbs_ma, thresholds; docs/programming.md), or RUN/summary.json#ID "
+            "for patient ID of a programmed run.",
+        ),
+    ] = None,
     quiet: QuietOpt = False,
 ) -> None:
     """Replay a recorded LFP through the device side, open loop: what every controller of
@@ -221,6 +263,7 @@ def replay_cmd(
         _check_checkpoint(checkpoint, s, "--checkpoint")
     elif s.compare.checkpoint and "learned" in s.controllers():
         _check_checkpoint(Path(s.compare.checkpoint), s, _field(scenario, "compare.checkpoint"))
+    prog = _read_program(program) if program is not None else None
     if out is None:
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         run_dir = Path("runs") / f"{s.name}-replay-{stamp}"
@@ -230,7 +273,9 @@ def replay_cmd(
     if not quiet:
         console.print(f"run directory: {run_dir}")
     try:
-        result = replay(recording, s, run_dir, lfp_channel=lfp_channel, checkpoint=checkpoint)
+        result = replay(
+            recording, s, run_dir, lfp_channel=lfp_channel, checkpoint=checkpoint, program=prog
+        )
     except (ReplayError, MissingExtraError) as e:
         _remove_created(created, run_dir)
         fail(str(e))

@@ -135,59 +135,78 @@ def _execute(s, out: Path | None, quiet: bool, **kwargs: Any):
     return result
 
 
-def _print_summary(result) -> None:
-    """One row per controller: cohort means with the half-width of their 95 % interval."""
-    summary = result.summary
+def summary_table(summary: dict[str, Any]) -> Table:
+    """One row per controller: cohort means with the half-width of their 95 % interval,
+    headings and cells broken over lines so the table stays whole at 80 columns."""
     walker = summary.get("reference") is None
     t = Table(
         title=f"{summary['scenario']}: {summary['n_patients']} held-out "
         f"{'envs' if walker else 'patients'}, mean ± 95 % CI half-width"
     )
     cols = (
-        ["controller", "return", "velocity cost/ep"]
+        ["controller", "return", "velocity\ncost/ep"]
         if walker
-        else ["controller", "biomarker % off", "TEED % cDBS", "in window %"]
+        else ["controller", "biomarker\n% off", "TEED\n% cDBS", "side\neffects\n%"]
     )
-    shield_col = "shield (count)" if walker else "shield % periods"
-    for c in [*cols, shield_col, "violations", "budgets (95 % bound)"]:
-        t.add_column(c, no_wrap=c == "controller")
+    shield_col = "shield\ncount" if walker else "shield\n%"
+    for c in [*cols, shield_col, "limit\nviol.", "budgets\n(95 %\nbound)"]:
+        t.add_column(c, no_wrap=not c.startswith("budgets"))
 
-    def f(m: Any) -> str:
+    def f(m: Any, scale: float = 1.0) -> str:
         if not isinstance(m, dict) or m.get("mean") is None:
             return "-"
         lo, hi = m["ci95"]
-        return f"{m['mean']:.1f}" if lo is None else f"{m['mean']:.1f} ±{(hi - lo) / 2:.1f}"
+        mean = m["mean"] * scale
+        if lo is None:
+            return f"{mean:.1f}"
+        return f"{mean:.1f}\n±{(hi - lo) / 2 * scale:.1f}"
 
     for name, m in summary["controllers"].items():
         verdicts = m.get("budget_verdicts") or {
             k: "pass" if ok else "fail" for k, ok in m.get("budgets_met", {}).items()
         }
-        over = [k for k, v in verdicts.items() if v == "fail"]
-        unsure = [k for k, v in verdicts.items() if v == "uncertain"]
+        over = [_short(k) for k, v in verdicts.items() if v == "fail"]
+        unsure = [_short(k) for k, v in verdicts.items() if v == "uncertain"]
         budgets = (
-            ", ".join(
+            "\n".join(
                 [
                     *(["over: " + ", ".join(over)] if over else []),
-                    *(["uncertain: " + ", ".join(unsure)] if unsure else []),
+                    *(["unsure: " + ", ".join(unsure)] if unsure else []),
                 ]
             )
             or "pass"
         )
-        keys = (
-            ["episode_return", "velocity"]
-            if walker
-            else ["biomarker_pct_of_off", "teed_pct_of_cdbs", "time_in_window_pct"]
-        )
+        if walker:
+            cells = [f(m.get("episode_return")), f(m.get("velocity"))]
+        else:
+            side = m.get("side_effect")
+            cells = [
+                f(m.get("biomarker_pct_of_off")),
+                f(m.get("teed_pct_of_cdbs")),
+                f(side, 100.0) if side is not None else "-",
+            ]
         t.add_row(
             name,
-            *(f(m.get(k)) for k in keys),
+            *cells,
             str(m["shield_interventions"]["total"])
             if walker or "shield_interventions_pct" not in m
             else f(m["shield_interventions_pct"]),
             str(m["hard_limit_violations"]["total"]),
             budgets,
         )
-    console.print(t)
+    return t
+
+
+_SHORT = {"over_suppression": "over-supp.", "side_effect": "side eff.", "stimulation": "stims/h"}
+
+
+def _short(budget: str) -> str:
+    """A budget's name as the 80-column table prints it."""
+    return _SHORT.get(budget, budget)
+
+
+def _print_summary(result) -> None:
+    console.print(summary_table(result.summary))
 
 
 def _finish(result, quiet: bool) -> None:

@@ -126,17 +126,20 @@ def make_controller(
     limits: StimulationLimits,
     dt_s: float,
     checkpoint: str | Path | None = None,
+    program: Any = None,
 ) -> Controller:
     """Build controller ``name``: a baseline with ``params`` (a dict or its parameter model,
     None for the defaults), ``"learned"`` from ``checkpoint``, or an outside controller
-    (:func:`resolve_controller`) with ``params`` as keyword arguments."""
+    (:func:`resolve_controller`) with ``params`` as keyword arguments. ``program``: the
+    patients' :class:`~neuromod.programming.Program`, whose per-patient settings a clinical
+    baseline takes (an outside controller reads the window from the observation)."""
     if name == LEARNED:
         if checkpoint is None:
             raise ValueError("the learned controller needs a checkpoint")
         return load_learned(checkpoint)
     if is_plugin(name):
         return _build_plugin(name, params, limits, dt_s)
-    return make_baseline(name, params, limits=limits, dt_s=dt_s)
+    return make_baseline(name, params, limits=limits, dt_s=dt_s, program=program)
 
 
 __all__ = [

@@ -17,6 +17,13 @@ Ramps. Each ramping baseline has its own rise and fall rates (mA/s). :func:`make
 lowers a rate that is faster than the stimulator's hard ramp limit to that limit, as a
 clinician's programmer would (the resolved rates are in the run's ``summary.json``).
 
+Programmed per patient. With a program (``make_baseline(..., program=)``, from
+:mod:`neuromod.programming`) every setting a clinician programs per patient comes from it,
+one value per patient (row): cDBS's amplitude, single threshold's threshold and on
+amplitude, dual threshold's thresholds and amplitude window, PI's set-point and output top,
+responsive's burst amplitude. The ``[baselines]`` table still sets everything else (ramps,
+counts, blanking, gains). Without one, the table's single setting serves every patient.
+
 Defaults and sources:
 
 - ``cdbs``: 2.5 mA at the stimulator's 130 Hz, 60 us (Fleming et al. 2020, Front Neurosci
@@ -175,7 +182,9 @@ PARAMS: dict[str, type[_Params]] = {
 def _rate(requested: float | None, limit: np.ndarray) -> np.ndarray:
     """A ramp rate per channel: the requested one (None: the limit), never above the limit."""
     lim = np.asarray(limit, dtype=float)
-    return lim.copy() if requested is None else np.minimum(float(requested), lim)
+    if requested is None:
+        return lim.copy()
+    return np.minimum(np.asarray(requested, dtype=float), lim)
 
 
 class _Baseline:
@@ -223,6 +232,18 @@ class _Baseline:
         """The resolved parameters (rates after the limits), for summaries."""
         return {}
 
+    programmed: tuple[str, ...] = ()
+    """The settings that came from the patients' program (empty: the table's)."""
+
+    def apply_program(self, settings: dict[str, np.ndarray]) -> None:
+        """Take per-patient settings (arrays with one row per patient); see the module doc."""
+        for k, v in settings.items():
+            self._set_programmed(k, np.array(v, dtype=float))
+        self.programmed = tuple(settings)
+
+    def _set_programmed(self, key: str, value: np.ndarray) -> None:
+        raise ValueError(f"{self.name} takes no programmed {key!r}")
+
 
 class Off(_Baseline):
     """No stimulation: the window minimum (0 mA by default) every period."""
@@ -248,10 +269,16 @@ class ContinuousDBS(_Baseline):
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         self._read(obs)
-        return self._ramp(np.full_like(self._u, self.amplitude_ma), self.up, self._inf)
+        target = np.broadcast_to(self.amplitude_ma, self._u.shape)
+        return self._ramp(target, self.up, self._inf)
+
+    def _set_programmed(self, key: str, value: np.ndarray) -> None:
+        if key != "amplitude_ma":
+            super()._set_programmed(key, value)
+        self.amplitude_ma = value
 
     def params(self) -> dict[str, Any]:
-        return {"amplitude_ma": self.amplitude_ma, "ramp_up_ma_per_s": self.up.tolist()}
+        return {"amplitude_ma": _plain(self.amplitude_ma), "ramp_up_ma_per_s": self.up.tolist()}
 
 
 class SingleThreshold(_Baseline):
@@ -265,10 +292,26 @@ class SingleThreshold(_Baseline):
     def __init__(self, limits: StimulationLimits, dt_s: float, p: SingleThresholdParams) -> None:
         super().__init__(limits, dt_s)
         self.threshold = float(p.threshold)
-        self.on_ma = float(p.on_ma)
-        r = self.on_ma / float(p.ramp_s)
-        self.up = _rate(r, limits.ramp_up)
-        self.down = _rate(r, limits.ramp_down)
+        self.ramp_s = float(p.ramp_s)
+        self._set_on(float(p.on_ma))
+
+    def _set_on(self, on_ma: float | np.ndarray) -> None:
+        self.on_ma = on_ma
+        r = np.asarray(on_ma, dtype=float) / self.ramp_s
+        self.up = _rate(r, self.limits.ramp_up)
+        self.down = _rate(r, self.limits.ramp_down)
+        # A patient whose on amplitude is the window's bottom ramps at the limit (r = 0
+        # would freeze the command).
+        self.up = np.where(self.up > 0, self.up, self.limits.ramp_up)
+        self.down = np.where(self.down > 0, self.down, self.limits.ramp_down)
+
+    def _set_programmed(self, key: str, value: np.ndarray) -> None:
+        if key == "threshold":
+            self.threshold = value
+        elif key == "on_ma":
+            self._set_on(value)
+        else:
+            super()._set_programmed(key, value)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         y, u = self._read(obs)
@@ -278,8 +321,8 @@ class SingleThreshold(_Baseline):
 
     def params(self) -> dict[str, Any]:
         return {
-            "threshold": self.threshold,
-            "on_ma": self.on_ma,
+            "threshold": _plain(self.threshold),
+            "on_ma": _plain(self.on_ma),
             "ramp_up_ma_per_s": self.up.tolist(),
             "ramp_down_ma_per_s": self.down.tolist(),
         }
@@ -307,6 +350,15 @@ class DualThreshold(_Baseline):
         self.up = _rate(p.ramp_up_ma_per_s, limits.ramp_up)
         self.down = _rate(p.ramp_down_ma_per_s, limits.ramp_down)
         self.blanking_steps = int(round(p.blanking_s / self.dt_s))
+        self.lower: float | np.ndarray = float(p.lower)
+        self.upper: float | np.ndarray = float(p.upper)
+        self.amplitude_min_ma: float | np.ndarray = float(p.amplitude_min_ma)
+        self.amplitude_max_ma: float | np.ndarray = float(p.amplitude_max_ma)
+
+    def _set_programmed(self, key: str, value: np.ndarray) -> None:
+        if key not in ("lower", "upper", "amplitude_min_ma", "amplitude_max_ma"):
+            super()._set_programmed(key, value)
+        setattr(self, key, value)
 
     def _reset_state(self, n_envs: int) -> None:
         self.state = np.full(n_envs, HOLD)
@@ -319,7 +371,7 @@ class DualThreshold(_Baseline):
         p = self.p
         sensing = self.blank == 0
         self.blank = np.maximum(self.blank - 1, 0)
-        above, below = y > p.upper, y < p.lower
+        above, below = y > self.upper, y < self.lower
         self.n_above = np.where(sensing, np.where(above, self.n_above + 1, 0), self.n_above)
         self.n_below = np.where(sensing, np.where(below, self.n_below + 1, 0), self.n_below)
         new = np.where(
@@ -334,11 +386,15 @@ class DualThreshold(_Baseline):
         self.blank = np.where(changed, self.blanking_steps, self.blank)
         self.state = new
         s = self.state[:, None]
-        target = np.where(s == UP, p.amplitude_max_ma, np.where(s == DOWN, p.amplitude_min_ma, u))
+        target = np.where(
+            s == UP, self.amplitude_max_ma, np.where(s == DOWN, self.amplitude_min_ma, u)
+        )
         return self._ramp(target, self.up, self.down)
 
     def params(self) -> dict[str, Any]:
         d = self.p.model_dump()
+        for k in ("lower", "upper", "amplitude_min_ma", "amplitude_max_ma"):
+            d[k] = _plain(getattr(self, k))
         d["ramp_up_ma_per_s"] = self.up.tolist()
         d["ramp_down_ma_per_s"] = self.down.tolist()
         return d
@@ -365,6 +421,18 @@ class PIControl(_Baseline):
         self.up = _rate(p.ramp_up_ma_per_s, limits.ramp_up)
         self.down = _rate(p.ramp_down_ma_per_s, limits.ramp_down)
         self.tt_s = float(p.tt_s if p.tt_s is not None else p.ti_s)
+        self.setpoint: float | np.ndarray = float(p.setpoint)
+        self.output_max_ma: float | np.ndarray = float(p.output_max_ma)
+
+    def _set_programmed(self, key: str, value: np.ndarray) -> None:
+        if key == "setpoint":
+            self.setpoint = value
+        elif key == "output_max_ma":
+            # One output for every channel: the lowest programmed top (the shield holds each).
+            top = value.min(axis=1) if value.ndim == 2 else value
+            self.output_max_ma = np.maximum(top, self.p.output_min_ma)
+        else:
+            super()._set_programmed(key, value)
 
     def _reset_state(self, n_envs: int) -> None:
         self.integral = np.zeros(n_envs)
@@ -372,11 +440,11 @@ class PIControl(_Baseline):
     def act(self, obs: np.ndarray) -> np.ndarray:
         y, u_prev = self._read(obs)
         p, T = self.p, self.dt_s
-        e = (y - p.setpoint) / p.setpoint
+        e = (y - self.setpoint) / self.setpoint
         step = p.kp * T / p.ti_s * e
         i_try = self.integral + step
         v = p.kp * e + i_try
-        out = np.clip(v, p.output_min_ma, p.output_max_ma)[:, None]
+        out = np.clip(v, p.output_min_ma, self.output_max_ma)[:, None]
         u = self._ramp(np.broadcast_to(out, u_prev.shape), self.up, self.down)
         u0 = u[:, 0]
         if p.anti_windup == "clamping":
@@ -391,6 +459,8 @@ class PIControl(_Baseline):
         d["ramp_up_ma_per_s"] = self.up.tolist()
         d["ramp_down_ma_per_s"] = self.down.tolist()
         d["tt_s"] = self.tt_s
+        d["setpoint"] = _plain(self.setpoint)
+        d["output_max_ma"] = _plain(self.output_max_ma)
         return d
 
 
@@ -424,6 +494,11 @@ class Responsive(_Baseline):
         self.day_periods = int(round(DAY_S / self.dt_s))
         self.up = _rate(None, limits.ramp_up)
         self.down = _rate(None, limits.ramp_down)
+
+    def _set_programmed(self, key: str, value: np.ndarray) -> None:
+        if key != "amplitude_ma":
+            super()._set_programmed(key, value)
+        self.amplitude_ma = value
 
     def _reset_state(self, n_envs: int) -> None:
         self.remaining = np.zeros(n_envs, dtype=int)  # periods left in the burst
@@ -465,9 +540,15 @@ class Responsive(_Baseline):
 
     def params(self) -> dict[str, Any]:
         d = self.p.model_dump()
+        d["amplitude_ma"] = _plain(self.amplitude_ma)
         d["ramp_up_ma_per_s"] = self.up.tolist()
         d["ramp_down_ma_per_s"] = self.down.tolist()
         return d
+
+
+def _plain(x: float | np.ndarray) -> float | list:
+    """A setting for ``summary.json``: a number, or per patient (and channel) a list."""
+    return x.tolist() if isinstance(x, np.ndarray) else float(x)
 
 
 BASELINES: dict[str, type[_Baseline]] = {
@@ -486,8 +567,11 @@ def make_baseline(
     *,
     limits: StimulationLimits,
     dt_s: float,
+    program: Any = None,
 ) -> _Baseline:
-    """Build baseline ``name`` with ``params`` (a parameter model, its fields, or None)."""
+    """Build baseline ``name`` with ``params`` (a parameter model, its fields, or None);
+    with ``program`` (a :class:`~neuromod.programming.Program`) the per-patient settings
+    come from it."""
     if name not in BASELINES:
         raise ValueError(f"unknown baseline {name!r} (allowed: {', '.join(BASELINES)})")
     model = PARAMS[name]
@@ -500,4 +584,8 @@ def make_baseline(
     cls = BASELINES[name]
     if name == "off":
         return cls(limits, dt_s)
-    return cls(limits, dt_s, p)
+    ctrl = cls(limits, dt_s, p)
+    settings = None if program is None else program.baseline_params(name)
+    if settings:
+        ctrl.apply_program(settings)
+    return ctrl

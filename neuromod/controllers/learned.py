@@ -49,6 +49,7 @@ class LearnedController:
         *,
         name: str = "learned",
         precision: str = "float64",
+        action_map: dict | None = None,
     ) -> None:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be 'float64' or 'float32', got {precision!r}")
@@ -58,6 +59,10 @@ class LearnedController:
         self.obs_mean = None if obs_mean is None else np.array(obs_mean, dtype=np.float64)
         self.obs_var = None if obs_var is None else np.array(obs_var, dtype=np.float64)
         self.obs_clip = float(obs_clip)
+        self.action_map = _checked_action_map(action_map)
+        self._map_lower = (
+            None if self.action_map is None else np.array(self.action_map["lower_ma"], float)
+        )
         self._device = next(actor.parameters()).device
         self._on_cpu = self._device.type == "cpu"
         self._std = None if obs_var is None else np.sqrt(self.obs_var + 1e-8)
@@ -94,7 +99,15 @@ class LearnedController:
         rms = state["obs_rms"]
         mean = None if rms is None else rms["mean"].numpy()
         var = None if rms is None else rms["var"].numpy()
-        return cls(actor, mean, var, state["obs_clip"], name=name, precision=precision)
+        return cls(
+            actor,
+            mean,
+            var,
+            state["obs_clip"],
+            name=name,
+            precision=precision,
+            action_map=state.get("action_map"),
+        )
 
     @property
     def n_channels(self) -> int:
@@ -113,11 +126,12 @@ class LearnedController:
     def act(self, observation: np.ndarray) -> np.ndarray:
         """Observation ``(n, obs_dim)`` -> amplitude ``(n, n_channels)``, mA (float64); a
         single ``(obs_dim,)`` observation gives ``(n_channels,)``."""
-        obs = np.asarray(observation, dtype=np.float64)
-        single = obs.ndim == 1
-        obs = self.normalize(obs.reshape(1, -1) if single else obs)
+        raw = np.asarray(observation, dtype=np.float64)
+        single = raw.ndim == 1
+        raw = raw.reshape(1, -1) if single else raw
+        obs = self.normalize(raw)
         if self.precision == "float64":
-            u = self._act64(obs)
+            u = self._to_ma(self._act64(obs), raw)
             return u[0] if single else u
         x = torch.from_numpy(obs.astype(np.float32))
         if self._on_cpu:
@@ -128,8 +142,19 @@ class LearnedController:
             f = (a.tanh_() if self._squash == "tanh" else a.clamp_(-1.0, 1.0)).cpu().numpy()
         # u = low + (f(a) + 1) / 2 (high - low): float32 operations in the actor's order, so
         # the result is the actor's ``deterministic`` bit for bit.
-        u = (self._low + (f + 1.0) * 0.5 * self._range).astype(np.float64)
+        u = self._to_ma((self._low + (f + 1.0) * 0.5 * self._range).astype(np.float64), raw)
         return u[0] if single else u
+
+    def _to_ma(self, u: np.ndarray, raw: np.ndarray) -> np.ndarray:
+        """The action in mA: as it is, or, for a policy trained on fractions of each
+        patient's programmed window, ``a_min + a (top - a_min)`` with the top the
+        observation carries (:func:`neuromod.envs.neuromod_env.window_command`)."""
+        m = self.action_map
+        if m is None:
+            return u
+        i, c = m["upper_index"], m["n_channels"]
+        lo = self._map_lower
+        return lo + u * (raw[:, i : i + c] - lo)
 
     def _act64(self, obs: np.ndarray) -> np.ndarray:
         """The forward pass in float64 on the weights widened exactly (on the CPU)."""
@@ -137,6 +162,20 @@ class LearnedController:
         a = _forward(self._layers, x, torch.float64)
         f = (a.tanh_() if self._squash == "tanh" else a.clamp_(-1.0, 1.0)).numpy()
         return self._low64 + (f + 1.0) * 0.5 * self._range64
+
+
+def _checked_action_map(m: dict | None) -> dict | None:
+    """A checkpoint's ``action_map`` (None: actions in mA), checked."""
+    if m is None:
+        return None
+    if m.get("kind") != "window_fraction":
+        raise ValueError(f"unknown action_map kind {m.get('kind')!r} (allowed: window_fraction)")
+    return {
+        "kind": "window_fraction",
+        "upper_index": int(m["upper_index"]),
+        "n_channels": int(m["n_channels"]),
+        "lower_ma": [float(x) for x in m["lower_ma"]],
+    }
 
 
 def _layers(mlp: torch.nn.Sequential) -> list[tuple]:

@@ -62,10 +62,15 @@ class ExportError(ValueError):
     """A run that cannot be exported as a device controller (one line, naming why)."""
 
 
-def observation_names(n_channels: int, features: tuple[str, ...] | None) -> list[str]:
+def observation_names(
+    n_channels: int, features: tuple[str, ...] | None, programmed: bool = False
+) -> list[str]:
     names = [*OBSERVATION_BASE, *(f"applied_{c}" for c in range(n_channels)), "biomarker_used"]
     if features is not None:
         names += ["detected", "detector_valid", *features]
+    if programmed:
+        names += [f"program_lower_ma_{c}" for c in range(n_channels)]
+        names += [f"program_upper_ma_{c}" for c in range(n_channels)]
     return names
 
 
@@ -104,6 +109,9 @@ def controller_arrays(loop: PatientLoop) -> dict[str, np.ndarray]:
         "level_off": np.array(loop.level_off, dtype=np.float64),
         "rhythm_off": np.array(loop.rhythm_off, dtype=np.float64),
     }
+    if loop.program is not None:  # each patient's programmed window (the shield's top)
+        a["program_lower_ma"] = np.array(loop.program.lower_ma, dtype=np.float64)
+        a["program_upper_ma"] = np.array(loop.program.upper_ma, dtype=np.float64)
     det = loop.detector
     if det is not None:
         a.update(
@@ -183,7 +191,9 @@ def write_controller(
             "fallback": shield_fallback,
             "initial_ma": [float(v) for v in np.asarray(initial_ma, float)],
         },
-        "observation": observation_names(loop.limits.n_channels, features),
+        "observation": observation_names(
+            loop.limits.n_channels, features, loop.program is not None
+        ),
         "obs_dim": obs_dim,
         "policy": {
             "squash": str(pol["squash"]),
@@ -207,6 +217,17 @@ def write_controller(
         },
         "arrays": {POLICY_FILE: _meta(pol), CONTROLLER_FILE: _meta(ctl)},
     }
+    if loop.program is not None:
+        if getattr(controller, "action_map", None) is None:
+            raise ExportError(
+                "the patients are programmed but the policy acts in mA; train it on the "
+                "programmed cohort (its actions are fractions of each window)"
+            )
+        manifest["action_map"] = dict(controller.action_map)
+        manifest["programming"] = {
+            "patients": [loop.program.record(i) for i in range(loop.program.n)],
+            "config": dict(loop.program.config),
+        }
     manifest["settings_sha256"] = settings_sha256(manifest)
     write_manifest(out, manifest)
     return out
@@ -218,13 +239,18 @@ SETTINGS_KEYS = (
 )  # fmt: skip
 """The manifest's entries the runtime reads: ``settings_sha256`` covers them, so an edited
 limit or shield setting is refused at load like a damaged file."""
+PROGRAM_KEYS = ("action_map",)
+"""Entries a programmed export adds, covered too where present (exports of cohorts
+without programs, and those written before programs existed, have none)."""
 
 
 def settings_sha256(manifest: dict[str, Any]) -> str:
-    """sha256 of the canonical JSON of the manifest's :data:`SETTINGS_KEYS`."""
+    """sha256 of the canonical JSON of the manifest's :data:`SETTINGS_KEYS` (and, where
+    present, :data:`PROGRAM_KEYS`)."""
     import hashlib
 
     data = {k: manifest.get(k) for k in SETTINGS_KEYS}
+    data.update({k: manifest[k] for k in PROGRAM_KEYS if k in manifest})
     text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -265,6 +291,7 @@ def load_controller(art_dir: str | Path, patient: int | None = None) -> DeviceCo
     per_patient = {
         "level_const", "level_B", "level_x0", "level_P0", "rhythm_const", "rhythm_x0",
         "rhythm_P0", "level_off", "rhythm_off", "det_thresholds", "det_obs_thresholds",
+        "program_lower_ma", "program_upper_ma",
     }  # fmt: skip
     params = {k: (v[row] if k in per_patient else v) for k, v in ctl.items()}
     limits = StimulationLimits(**manifest["limits"])
@@ -277,6 +304,7 @@ def load_controller(art_dir: str | Path, patient: int | None = None) -> DeviceCo
         initial_ma=np.asarray(sh["initial_ma"], float),
         shield_method=sh["method"],
         shield_fallback=sh["fallback"],
+        action_map=manifest.get("action_map"),
     )
     ctrl.patient_id = pid
     ctrl.manifest = manifest

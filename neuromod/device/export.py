@@ -133,9 +133,12 @@ def replay_recording(art_dir: str | Path, rec: dict[str, np.ndarray]) -> dict[st
     per_patient = []
     violations: dict[str, int] = {}
     limits = dt_s = None
+    tops = np.full((n, c), np.inf)  # each patient's programmed top (inf: none)
     for k, pid in enumerate(rec["patient_ids"].tolist()):
         ctrl = load_controller(art_dir, patient=pid)
         limits, dt_s = ctrl.limits, ctrl.dt_s
+        if ctrl.program is not None:
+            tops[k] = ctrl.program[1]
         for ep in range(E):
             commands[ep, 0, k] = ctrl.reset(rec["z0"][ep, k], rec["lfp0"][ep, k])
             for t in range(1, T):
@@ -146,7 +149,8 @@ def replay_recording(art_dir: str | Path, rec: dict[str, np.ndarray]) -> dict[st
     for ep in range(E):
         prev = safe
         for t in range(T):
-            for key, v in count_violations(limits, dt_s, prev, commands[ep, t]).items():
+            audit = count_violations(limits, dt_s, prev, commands[ep, t], tops)
+            for key, v in audit.items():
                 violations[key] = violations.get(key, 0) + v
             prev = commands[ep, t]
     return {

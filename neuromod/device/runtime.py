@@ -211,6 +211,7 @@ class DeviceController:
         initial_ma: np.ndarray,
         shield_method: str = "closed_form",
         shield_fallback: str = "hold",
+        action_map: dict[str, Any] | None = None,
     ) -> None:
         self.params = params
         self.policy = policy
@@ -218,7 +219,27 @@ class DeviceController:
         self.dt_s = float(dt_s)
         self.n_channels = c = int(limits.n_channels)
         self.samples_per_period = int(params["samples_per_period"])
-        self.shield = Shield(limits, self.dt_s, method=shield_method, fallback=shield_fallback)
+        # The patient's programmed window (None: none): the shield enforces its top, the
+        # observation carries it, and a policy trained on fractions of it maps through it.
+        self.program: tuple[list[float], list[float]] | None = None
+        top = None
+        if "program_upper_ma" in params:
+            lo_p = [float(v) for v in np.asarray(params["program_lower_ma"], float).reshape(c)]
+            top = np.asarray(params["program_upper_ma"], float).reshape(1, c)
+            self.program = (lo_p, top[0].tolist())
+        self.shield = Shield(
+            limits,
+            self.dt_s,
+            method=shield_method,
+            fallback=shield_fallback,
+            window_upper_ma=top,
+        )
+        if (action_map is not None) != (self.program is not None):
+            raise ValueError(
+                "a programmed patient needs a policy acting on fractions of the window "
+                "(manifest action_map), and such a policy a programmed patient"
+            )
+        self._map_lower = None if action_map is None else [float(v) for v in action_map["lower_ma"]]
         self.initial_ma = [float(v) for v in np.asarray(initial_ma, float).reshape(c)]
         self._lower = [float(v) for v in np.broadcast_to(limits.lower_ma, (c,))]
         self._upper_ma = [float(v) for v in np.broadcast_to(limits.upper_ma, (c,))]
@@ -247,7 +268,8 @@ class DeviceController:
         self.level_off = float(params["level_off"])
         self.rhythm_off = float(params["rhythm_off"])
         self.detector = _Detector(params) if "det_sos" in params else None
-        self.obs_dim = 6 + c + (0 if self.detector is None else 2 + len(self.detector.features))
+        self._program_at = 6 + c + (0 if self.detector is None else 2 + len(self.detector.features))
+        self.obs_dim = self._program_at + (0 if self.program is None else 2 * c)
         if policy.obs_dim != self.obs_dim:
             raise ValueError(
                 f"the policy takes {policy.obs_dim} observations, the controller makes "
@@ -374,9 +396,20 @@ class DeviceController:
         if det is not None:
             for j, v in enumerate(det):
                 o[6 + c + j] = _bounded(v)
+        if self.program is not None:
+            at = self._program_at
+            for j in range(c):
+                o[at + j] = _bounded(self.program[0][j])
+                o[at + c + j] = _bounded(self.program[1][j])
         # 4. Act (float32 observation, widened exactly).
         np.copyto(self._obs64, self._obs32)
         self.policy.act_row(self._obs64_row, self._proposal_row)
+        if self._map_lower is not None:
+            # A fraction of the window: a_min + f (top - a_min), the top as observed.
+            lo, row, top_at = self._map_lower, self._proposal_row, self._program_at + c
+            obs64 = self._obs64_row
+            for j in range(c):
+                row[j] = lo[j] + row[j] * (obs64[top_at + j] - lo[j])
         # 5. Shield, from the previous command.
         u, self.fallback, self.override = self.shield.project_values(
             self._proposal_row.tolist(), self._prev

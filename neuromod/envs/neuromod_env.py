@@ -13,7 +13,11 @@ Observation (float32, never NaN; see :class:`neuromod.loop.PatientLoop`): the Ka
 biomarker level and its standard deviation (relative to the untreated measured level), the
 rhythm amplitude (relative to untreated) and its phase as cos/sin, the last applied amplitude
 per channel (relative to the window top), and whether this period's measurement was used
-(0 on a dropout or a gated artifact). Nothing from the ground truth.
+(0 on a dropout or a gated artifact); with a seizure detector its flag and features; with
+per-patient programming (``programming={"mode": "per_patient", ...}``,
+:mod:`neuromod.programming`) each patient's programmed window (lower and upper limit per
+channel, mA), and the shield then enforces that patient's upper limit. Nothing from the
+ground truth.
 
 Reward and costs: see :mod:`neuromod.loop`; costs in ``info["cost"]``, names in
 ``metadata["cost_names"]``. Continuing tasks end by time limit only: ``truncated``.
@@ -46,6 +50,21 @@ def _sensor(sensor: patient_models.Sensor | dict | None) -> patient_models.Senso
     if sensor is None or isinstance(sensor, patient_models.Sensor):
         return sensor
     return patient_models.Sensor(**sensor)
+
+
+def _program(loop: PatientLoop, programming: dict | None) -> None:
+    """Run each patient's programming session where ``programming`` asks for it."""
+    if not programming:
+        return
+    from neuromod.programming import ProgrammingConfig, program_patients
+
+    cfg = (
+        programming
+        if isinstance(programming, ProgrammingConfig)
+        else ProgrammingConfig(**programming)
+    )
+    if cfg.per_patient:
+        loop.set_program(program_patients(loop, cfg))
 
 
 ACTION_DTYPES = ("float64", "float32", "float16")
@@ -89,6 +108,7 @@ class NeuromodEnv(gym.Env):
         detector: dict | None = None,
         stimulation_on_ma: float | None = None,
         action_dtype: str = "float64",
+        programming: dict | None = None,
     ) -> None:
         self.loop = PatientLoop(
             model,
@@ -105,6 +125,7 @@ class NeuromodEnv(gym.Env):
             detector=detector,
             stimulation_on_ma=stimulation_on_ma,
         )
+        _program(self.loop, programming)
         # The instance's cost channels (a "stimulation" channel when stimulation_on_ma is set).
         self.metadata = {**self.metadata, "cost_names": list(self.loop.cost_names)}
         self.action_space, self.observation_space = _spaces(self.loop, action_dtype)
@@ -161,6 +182,7 @@ class NeuromodVectorEnv(VectorEnv):
         detector: dict | None = None,
         stimulation_on_ma: float | None = None,
         action_dtype: str = "float64",
+        programming: dict | None = None,
     ) -> None:
         self.loop = PatientLoop(
             model,
@@ -177,6 +199,7 @@ class NeuromodVectorEnv(VectorEnv):
             detector=detector,
             stimulation_on_ma=stimulation_on_ma,
         )
+        _program(self.loop, programming)
         # The instance's cost channels (a "stimulation" channel when stimulation_on_ma is set).
         self.metadata = {**self.metadata, "cost_names": list(self.loop.cost_names)}
         self.num_envs = num_envs
@@ -222,6 +245,60 @@ class NeuromodVectorEnv(VectorEnv):
         return obs, reward.astype(np.float64), np.zeros(self.num_envs, dtype=bool), truncated, info
 
 
+# ---- the learner's action, relative to each patient's window ------------------------------
+WINDOW_FRACTION = "window_fraction"
+"""The ``action_map`` kind of :class:`WindowFractionAction` (``metadata["action_map"]``)."""
+
+
+def window_command(fraction: np.ndarray, lower_ma: np.ndarray, top_ma: np.ndarray) -> np.ndarray:
+    """mA from a fraction of the programmed window: ``u = a_min + f (top - a_min)`` per
+    channel, f = 1 at the patient's programmed upper limit. Not clipped: a fraction above 1
+    asks for more than the window, and the shield projects it (and records why)."""
+    lo = np.asarray(lower_ma, dtype=np.float64)
+    return lo + np.asarray(fraction, dtype=np.float64) * (np.asarray(top_ma, np.float64) - lo)
+
+
+class WindowFractionAction(gym.vector.VectorActionWrapper):
+    """A programmed cohort's actions as fractions of each patient's window, for a learner:
+    the action space is ``[0, 1]^C`` and :func:`window_command` turns an action into mA with
+    the patient's own upper limit, so one policy serves patients with different windows.
+    ``metadata["action_map"]`` tells a controller where the observation carries the upper
+    limits, so that it maps its actions the same way
+    (:class:`~neuromod.controllers.learned.LearnedController`, the device runtime)."""
+
+    def __init__(self, env: VectorEnv) -> None:
+        super().__init__(env)
+        loop = env.unwrapped.loop
+        if loop.program is None:
+            raise ValueError(
+                "WindowFractionAction needs a programmed cohort (programming='per_patient')"
+            )
+        c = loop.limits.n_channels
+        self._lower = np.asarray(loop.limits.lower_ma, dtype=np.float64)
+        self._top = np.asarray(loop.program.upper_ma, dtype=np.float64).copy()
+        self.single_action_space = spaces.Box(0.0, 1.0, shape=(c,), dtype=np.float64)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self.metadata = {**env.metadata, "action_map": action_map(loop)}
+
+    def actions(self, actions: Any) -> np.ndarray:
+        a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        return window_command(a, self._lower, self._top)
+
+
+def action_map(loop: PatientLoop) -> dict[str, Any] | None:
+    """How a learned policy's action becomes mA on this loop's patients (None: the action is
+    mA already): the kind, where the observation holds each upper limit, the window's bottom."""
+    if loop.program is None:
+        return None
+    c = loop.limits.n_channels
+    return {
+        "kind": WINDOW_FRACTION,
+        "upper_index": int(loop.program_obs_index + c),
+        "n_channels": c,
+        "lower_ma": np.asarray(loop.limits.lower_ma, dtype=float).reshape(c).tolist(),
+    }
+
+
 # ---- the registered tasks ----------------------------------------------------------------
 TASKS: dict[str, dict[str, Any]] = {
     env_id: {k: Scoring(**v) if k == "scoring" else v for k, v in kw.items()}
@@ -231,6 +308,9 @@ TASKS: dict[str, dict[str, Any]] = {
 
 
 def _shield_for(loop: PatientLoop) -> Shield:
+    """The stimulator's shield; with programs, each patient's upper limit is enforced too."""
+    if loop.program is not None:
+        return Shield(loop.limits, loop.dt_s, window_upper_ma=loop.program.upper_ma)
     return Shield(loop.limits, loop.dt_s)
 
 

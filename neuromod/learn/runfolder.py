@@ -316,6 +316,7 @@ class RunFolder:
             "cost_scale": self.scale.tolist(),
             "obs_rms": None if obs_rms is None else obs_rms.state_dict(),
             "obs_clip": self.cfg.obs_clip,
+            "action_map": self.env.metadata.get("action_map"),
             "generator": self.generator.get_state(),
             "rng": rng_state(),
             "collector": self.collector.state_dict(),
@@ -333,7 +334,9 @@ class RunFolder:
 
         rms = self.obs_rms
         mean, var = (rms.mean, rms.var) if rms is not None else (None, None)
-        return LearnedController(actor, mean, var, self.cfg.obs_clip)
+        return LearnedController(
+            actor, mean, var, self.cfg.obs_clip, action_map=self.env.metadata.get("action_map")
+        )
 
     def result(self, actor: Any, critics: Any, env_steps: int, updates: int) -> TrainResult:
         """The run's :class:`TrainResult`, with the deployable controller."""

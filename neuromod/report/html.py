@@ -184,6 +184,7 @@ def context(ev: RunEvidence, images: dict[str, str], when: str) -> dict[str, Any
             f"{ch} ≤ {fmt(k * ev.budget_values[ch])}" + (f" {unit}" if unit else "")
         )
     return {
+        "programming": programming_rows((ev.summary or {}).get("programming")),
         "ev": ev,
         "title": _title(ev),
         "patient_model": _model_line((ev.summary or {}).get("patient_model"))
@@ -214,6 +215,49 @@ def context(ev: RunEvidence, images: dict[str, str], when: str) -> dict[str, Any
         "FAIL": FAIL,
         "NO_DATA": NO_DATA,
         "UNCERTAIN": UNCERTAIN,
+    }
+
+
+def programming_rows(prog: Any) -> dict[str, Any] | None:
+    """The report's "Programming" section from ``summary.json``'s ``programming`` (None:
+    the run was not programmed per patient)."""
+    if not isinstance(prog, dict) or not prog.get("patients"):
+        return None
+
+    def amps(v: Any) -> str:
+        vals = v if isinstance(v, list) else [v]
+        return ", ".join("none" if x is None else fmt(x) for x in vals)
+
+    rows = []
+    for p in prog["patients"]:
+        win = p.get("window_ma") or []
+        dual = p.get("dual_thresholds") or [None, None]
+        rows.append(
+            {
+                "patient": p.get("patient"),
+                "window": "; ".join(f"{fmt(a)}–{fmt(b)}" for a, b in win),
+                "cdbs": amps(p.get("cdbs_ma")),
+                "side_effect": amps(p.get("side_effect_ma")),
+                "single": fmt(p.get("single_threshold")),
+                "dual": f"{fmt(dual[0])} / {fmt(dual[1])}",
+                "pi": fmt(p.get("pi_setpoint")),
+                "best": fmt(
+                    None if p.get("best_suppression") is None else 100 * p["best_suppression"]
+                ),
+                "session_s": fmt(p.get("session_s")),
+                "steps": p.get("steps"),
+            }
+        )
+    c = prog.get("cohort") or {}
+    cfg = prog.get("config") or {}
+    return {
+        "rows": rows,
+        "cohort": {k: fmt(v) for k, v in c.items()},
+        "step_ma": fmt(cfg.get("step_ma")),
+        "hold_s": fmt(cfg.get("hold_s")),
+        "margin_ma": fmt(cfg.get("margin_ma")),
+        "miss": fmt(cfg.get("miss_probability")),
+        "rule": cfg.get("amplitude_rule", "-"),
     }
 
 

@@ -39,6 +39,8 @@ def env_kwargs(s: Scenario, role: str) -> dict[str, Any]:
     }
     if s.detector is not None:
         kw["detector"] = s.detector.model_dump()
+    if s.programming.per_patient:
+        kw["programming"] = s.programming.model_dump()
     if s.budgets.stimulations_per_hour is not None:
         kw["stimulation_on_ma"] = stimulation_on_ma(r)
     if s.is_outside_model:  # the generic id: model= names it
@@ -84,6 +86,10 @@ def make_env(s: Scenario, role: str, num_envs: int | None = None, first_patient:
         kw["first_patient"] = int(first_patient)
     env = gym.make_vec(s.env_id, num_envs=num_envs, **kw)
     _apply_estimator(env, s)
+    if role == "train" and env.unwrapped.loop.program is not None:
+        from neuromod.envs.neuromod_env import WindowFractionAction
+
+        env = WindowFractionAction(env)  # the learner acts on fractions of each window
     return env
 
 

@@ -52,6 +52,8 @@ class NeuromodEvaluator:
         self.stim_on_ma = stimulation_on_ma(self.r)
         self.off: Evaluation | None = None
         self.off_episode_bm: np.ndarray | None = None  # (episodes, n)
+        self.program = self.loop.program
+        """Each held-out patient's program (None: cohort programming)."""
 
     @classmethod
     def for_scoring(
@@ -114,6 +116,8 @@ class NeuromodEvaluator:
                 # against what it received the period before.
                 applied = np.asarray(info.get("applied_ma", sh["applied"]), dtype=float)
                 _audit_rows(self.limits, self.dt_s, prev, applied, acc)
+                if self.program is not None:
+                    _audit_program(self.program.upper_ma, proposed, applied, acc)
                 prev = applied
                 bm = np.asarray(info["biomarker_norm"], float)
                 acc.steps += 1
@@ -278,12 +282,17 @@ class NeuromodEvaluator:
             "total": int(a.violations.sum()),
             "by_limit": dict(a.violation_kinds),
         }
+        if getattr(self, "program", None) is not None:
+            m["above_program_pct"] = mean_ci95(100.0 * a.above_program / st)
         m["reward"] = mean_ci95(a.reward / st)
         m["n_patients"] = self.n
         _add_budgets(m, budgets)
         m["params"] = ev.params
         m["per_patient"] = {
             "biomarker_pct_of_off": _pct(a.biomarker, off.biomarker).tolist()
+            if off is not None
+            else None,
+            "symptom_pct_of_off": _pct(a.symptom, off.symptom).tolist()
             if off is not None
             else None,
             "teed_pct_of_cdbs": (100.0 * a.teed / st / self.teed_cdbs).tolist(),
@@ -325,6 +334,24 @@ class NeuromodEvaluator:
             counts = ("n_seizures", "n_detected", "n_early", "n_false")
             out["detection_counts"] = {k: q[k] for k in counts}
         return out
+
+
+def _audit_program(
+    upper_ma: np.ndarray, proposed: np.ndarray, applied: np.ndarray, acc: Accumulator
+) -> None:
+    """The programmed upper limits, audited apart from the shield: an applied amplitude
+    above a patient's limit is a violation (``by_limit["programmed_upper"]``); a proposal
+    above it counts in ``above_program`` (what the shield projected for that reason)."""
+    tol = 1e-9
+    over = np.any(applied > upper_ma + tol, axis=1)
+    if over.any():
+        acc.violations += over
+        acc.violation_kinds["programmed_upper"] = acc.violation_kinds.get(
+            "programmed_upper", 0
+        ) + int(over.sum())
+    with np.errstate(invalid="ignore"):
+        asked = np.any(~(proposed <= upper_ma + tol), axis=1)
+    acc.above_program += asked
 
 
 def _fallback_name(code: int) -> str | None:

@@ -47,6 +47,9 @@ class Accumulator:
     stim_onsets: np.ndarray = field(init=False)
     """Periods in which stimulation came on (above the on-threshold after a period below it,
     or in an episode's first period): the number of stimulations."""
+    above_program: np.ndarray = field(init=False)
+    """Periods in which the proposal asked for more than the patient's programmed upper
+    limit (the shield projected it to the limit); 0 without programs."""
     violation_kinds: dict[str, int] = field(default_factory=dict)
     reasons: dict[str, np.ndarray] = field(default_factory=dict)
     """Per reason of :data:`safety.wrappers.INPUT_REASONS`: periods per patient it applied."""
@@ -68,6 +71,7 @@ class Accumulator:
             "amplitude",
             "offline_beta",
             "stim_onsets",
+            "above_program",
         ):
             setattr(self, name, z.copy())
         self.costs = np.zeros((self.n, self.k))

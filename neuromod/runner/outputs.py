@@ -88,6 +88,9 @@ class NullRecorder:
     def log_training(self, *a: Any, **k: Any) -> None:
         pass
 
+    def log_programming(self, *a: Any, **k: Any) -> None:
+        pass
+
     def close(self) -> None:
         pass
 

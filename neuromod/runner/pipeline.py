@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from neuromod.controllers import LEARNED, load_learned, make_controller
+from neuromod.programming import programming_summary
 from neuromod.runner.base import REFERENCE, Progress, QuietProgress, RunError
 from neuromod.runner.build import controller_params
 from neuromod.runner.evaluate import NeuromodEvaluator
@@ -100,6 +101,11 @@ def _evaluate_all(
     ev_cls = WalkerEvaluator if s.is_walker else NeuromodEvaluator
     evaluator = ev_cls(s, r.recorder, progress)
     r.summary["cost_names"] = evaluator.cost_names
+    program = getattr(evaluator, "program", None)
+    if program is not None:
+        r.summary["programming"] = programming_summary(program)
+        r.recorder.log_programming(program)
+        r.save()
     resolved = s.resolved()
     order = list(names)
     if not s.is_walker and REFERENCE in order:
@@ -130,7 +136,13 @@ def _evaluate_all(
         else:
             label = name
             params = controller_params(resolved, name)
-            ctrl = make_controller(name, params, limits=evaluator.limits, dt_s=evaluator.dt_s)
+            ctrl = make_controller(
+                name,
+                params,
+                limits=evaluator.limits,
+                dt_s=evaluator.dt_s,
+                program=getattr(evaluator, "program", None),
+            )
             ev = evaluator.evaluate(label, ctrl)
             m = evaluator.metrics(ev, s.budget_map())
         r.summary["controllers"][label] = m

@@ -133,7 +133,9 @@ def _chunk_task(task: _ChunkTask) -> dict[str, Any]:
             done = ev.evaluate(s.learned_name, load_learned(task.checkpoint))
         else:
             p = controller_params(s.resolved(), name)
-            done = ev.evaluate(name, make_controller(name, p, limits=ev.limits, dt_s=ev.dt_s))
+            done = ev.evaluate(
+                name, make_controller(name, p, limits=ev.limits, dt_s=ev.dt_s, program=ev.program)
+            )
         evals[done.name] = (done.acc, done.params, done.extra)
         seconds[done.name] = time.perf_counter() - t1
     return {

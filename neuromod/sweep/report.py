@@ -65,7 +65,7 @@ def _stats_of(summaries: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-CLINICAL = ("cdbs", "single_threshold", "dual_threshold", "pi")
+CLINICAL = ("cdbs", "single_threshold", "dual_threshold", "pi", "responsive")
 """The clinical controllers a learned one is compared with (off is the reference, not one)."""
 PAIRED_METRIC = "biomarker_pct_of_off"
 
@@ -81,7 +81,15 @@ def learned_name(summary: dict[str, Any]) -> str | None:
     return algo if algo in summary.get("controllers", {}) else None
 
 
-def paired_comparison(summary: dict[str, Any], metric: str = PAIRED_METRIC) -> dict[str, Any]:
+def paired_metric(summary: dict[str, Any]) -> str:
+    """The symptom the comparison is on: the seizure burden relative to off where the model
+    has seizures (``symptom_pct_of_off``), else the biomarker (beta) relative to off."""
+    ctrls = summary.get("controllers", {})
+    seizures = any("seizure_burden_pct" in m for m in ctrls.values())
+    return "symptom_pct_of_off" if seizures else PAIRED_METRIC
+
+
+def paired_comparison(summary: dict[str, Any], metric: str | None = None) -> dict[str, Any]:
     """One run (seed): the learned controller against the best clinical controller inside
     every budget (judged on the upper bound; lowest mean ``metric``), patient by patient.
 
@@ -94,6 +102,7 @@ def paired_comparison(summary: dict[str, Any], metric: str = PAIRED_METRIC) -> d
     the comparator's (None when there is none)."""
     from scipy import stats
 
+    metric = metric or paired_metric(summary)
     ctrls = summary.get("controllers", {})
     learned = learned_name(summary)
     in_budget = [c for c in CLINICAL if c in ctrls and ctrls[c].get("budgets_pass")]
@@ -135,6 +144,12 @@ def paired_comparison(summary: dict[str, Any], metric: str = PAIRED_METRIC) -> d
     if learned is None or best is None:
         return row
     row["at_least_as_good"] = bool(row["learned_mean"] <= row["clinical_mean"] + 1e-12)
+    # The issue's claim: more suppression at no more energy than the comparator.
+    le, ce = row["learned_energy_pct"], row["clinical_energy_pct"]
+    row["no_more_energy"] = bool(le is not None and ce is not None and le <= ce + 1e-12)
+    row["better_at_no_more_energy"] = bool(
+        row["no_more_energy"] and row["learned_mean"] < row["clinical_mean"]
+    )
     x = ((ctrls[learned].get("per_patient") or {}).get(metric)) or []
     y = ((ctrls[best].get("per_patient") or {}).get(metric)) or []
     if len(x) == len(y) and x:
@@ -174,6 +189,11 @@ def _paired_of(summaries: list[dict[str, Any]]) -> dict[str, Any] | None:
         },
         "learned_in_budget": {
             "passed": sum(r["learned_budgets_pass"] for r in rows),
+            "runs": len(rows),
+        },
+        "better_at_no_more_energy": {
+            "yes": sum(bool(r.get("better_at_no_more_energy")) for r in compared),
+            "compared": len(compared),
             "runs": len(rows),
         },
         "at_least_as_good": {

@@ -23,6 +23,7 @@ import numpy as np
 from neuromod.telemetry.mcap_log import (
     EPISODE_TOPIC,
     LFP_TOPIC,
+    PROGRAMMING_TOPIC,
     STEP_TOPIC,
     TRAINING_TOPIC,
     McapLog,
@@ -41,6 +42,7 @@ __all__ = [
     "EPISODE_TOPIC",
     "LFP_TOPIC",
     "MCAP_NAME",
+    "PROGRAMMING_TOPIC",
     "RRD_NAME",
     "STEP_TOPIC",
     "TRAINING_TOPIC",
@@ -202,6 +204,23 @@ class RunRecorder:
             self._mcap.write(EPISODE_TOPIC, m)
             if self._rerun is not None:
                 self._rerun.add_episode(m["controller"], m["patient"], m["episode"], m["summary"])
+            self._dirty = True
+
+    def log_programming(self, program: Any) -> None:
+        """Record the held-out patients' programming sessions (a
+        :class:`~neuromod.programming.Program`): every hold, and each patient's program with
+        their last hold (``/programming``)."""
+        with self._lock:
+            self._check_open()
+            for i in range(program.n):
+                holds = program.holds[i] if program.holds else []
+                record = to_plain(program.record(i))
+                record.pop("titration", None)
+                for j, h in enumerate(holds):
+                    m = {"patient": int(program.patient_ids[i]), "hold": j, **to_plain(h)}
+                    if j == len(holds) - 1:
+                        m["program"] = record
+                    self._mcap.write(PROGRAMMING_TOPIC, m)
             self._dirty = True
 
     def log_training(self, update: int, metrics: dict) -> None:

@@ -8,6 +8,8 @@ read it without neuromod:
     /episode    one summary per finished episode (see EPISODE_SCHEMA)
     /training   one message per learner update (see TRAINING_SCHEMA)
     /lfp        the sensed LFP of one patient's control period (see LFP_SCHEMA), where logged
+    /programming  one message per patient and hold of the programming session, where the
+                patients were programmed per patient (see PROGRAMMING_SCHEMA)
 
 Non-finite floats (a dropped-out measurement is NaN) are written as JSON ``null``;
 :func:`read_steps` turns them back into NaN.
@@ -38,9 +40,10 @@ STEP_TOPIC = "/step"
 EPISODE_TOPIC = "/episode"
 TRAINING_TOPIC = "/training"
 LFP_TOPIC = "/lfp"
-FORMAT = "neuromod-telemetry/2"
+PROGRAMMING_TOPIC = "/programming"
+FORMAT = "neuromod-telemetry/3"
 """Written to the file's ``neuromod`` metadata record; bump when a schema changes (2 added
-``/lfp``; a reader of 2 reads 1, which has no LFP)."""
+``/lfp``, 3 ``/programming``; a reader of 3 reads 1 and 2, which have neither)."""
 
 CHUNK_SIZE_BYTES = 64 * 1024
 """Chunks close at this size or at each flush, whichever comes first."""
@@ -195,11 +198,39 @@ LFP_SCHEMA: dict[str, Any] = {
     "required": ["controller", "patient", "episode", "t_s", "rate_hz", "unit", "samples"],
 }
 
+PROGRAMMING_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "neuromod.ProgrammingHold",
+    "description": (
+        "One hold of a held-out patient's programming session (neuromod.programming), in "
+        "session order, and with the last hold the program it produced."
+    ),
+    "type": "object",
+    "properties": {
+        "patient": {"type": "integer"},
+        "hold": {"type": "integer", "description": "index of the hold in the session"},
+        "phase": {"type": "string", "description": "ascend, descend, at_upper or at_lower"},
+        "channel": {"type": ["integer", "null"], "description": "the titrated channel"},
+        "amplitude_ma": {
+            "anyOf": [_NUM, {"type": "array", "items": _NUM}],
+            "description": "the amplitude held, mA (per channel at the limits)",
+        },
+        "biomarker": {**_NUM, "description": "median device biomarker over the hold"},
+        "reported": {"type": "boolean", "description": "a side effect was reported"},
+        "program": {
+            "type": "object",
+            "description": "the patient's program (with the session's last hold only)",
+        },
+    },
+    "required": ["patient", "hold", "phase", "amplitude_ma", "biomarker", "reported"],
+}
+
 SCHEMAS = {
     STEP_TOPIC: STEP_SCHEMA,
     EPISODE_TOPIC: EPISODE_SCHEMA,
     TRAINING_TOPIC: TRAINING_SCHEMA,
     LFP_TOPIC: LFP_SCHEMA,
+    PROGRAMMING_TOPIC: PROGRAMMING_SCHEMA,
 }
 
 
