@@ -226,10 +226,26 @@ def main() -> None:
     ap.add_argument("scenario")
     ap.add_argument("--seeds", default="0-4")
     ap.add_argument("--plot", action="store_true", help="redraw the figure from the results")
+    ap.add_argument(
+        "--place",
+        action="store_true",
+        help="evaluate nothing: place the learned controller of the committed seed runs "
+        "against the committed frontiers, and redraw",
+    )
     args = ap.parse_args()
     dest = RESULTS / f"{args.scenario}_families_frontier.json"
     if args.plot:
         plot(args.scenario, json.loads(dest.read_text()), FIGURES / f"{args.scenario}_frontier.png")
+        return
+    if args.place:
+        doc = json.loads(dest.read_text())
+        runs = json.loads((RESULTS / f"{args.scenario}_seeds.json").read_text())["seeds"]
+        by = {x["seed"]: x for x in runs}
+        for sd in doc["seeds"]:
+            place_learned(sd, by.get(sd["seed"]))
+        dest.write_text(json.dumps(doc, indent=1) + "\n")
+        plot(args.scenario, doc, FIGURES / f"{args.scenario}_frontier.png")
+        print(json.dumps(_verdicts(doc)))
         return
     from neuromod.scenario import load_scenario
 
@@ -259,18 +275,19 @@ def main() -> None:
     }
     dest.write_text(json.dumps(doc, indent=1) + "\n")
     plot(args.scenario, doc, FIGURES / f"{args.scenario}_frontier.png")
-    summary = {
-        str(sd["seed"]): {
-            "outside": [
-                f for f, v in (sd.get("learned_vs_frontier") or {}).items() if v["outside"]
-            ],
-            "inside": [
-                f for f, v in (sd.get("learned_vs_frontier") or {}).items() if not v["outside"]
-            ],
+    print(json.dumps({**_verdicts(doc), "wall_s": doc["wall_s"]}))
+
+
+def _verdicts(doc: dict[str, Any]) -> dict[str, Any]:
+    """Per seed, the families the learned controller lies outside of and inside of."""
+    seeds = {}
+    for sd in doc["seeds"]:
+        v = sd.get("learned_vs_frontier") or {}
+        seeds[str(sd["seed"])] = {
+            "outside": [f for f, x in v.items() if x["outside"]],
+            "inside": [f for f, x in v.items() if not x["outside"]],
         }
-        for sd in docs
-    }
-    print(json.dumps({"scenario": args.scenario, "seeds": summary, "wall_s": doc["wall_s"]}))
+    return {"scenario": doc["scenario"], "seeds": seeds}
 
 
 if __name__ == "__main__":

@@ -337,3 +337,49 @@ def test_a_dropout_in_the_recording_is_a_nan_feature_and_the_replay_goes_on():
     assert np.isnan(z).sum() == 15
     assert abs(np.nanmedian(z) / loop.level_off[0] - 1.0) < 0.1
     assert loop.arx.b[0].tolist() == [0.0, 0.0]  # nothing was delivered: no stimulation gain
+
+
+def test_a_replay_under_a_program_holds_its_window_and_takes_its_settings(bids_root, tmp_path):
+    """``--program``: the shield enforces the patient's upper limit for every controller and
+    cDBS runs at the programmed amplitude, whatever the scenario's cohort setting (2.5 mA)."""
+    record = {"window_ma": [[0.5, 1.6]], "cdbs_ma": [1.2], "single_threshold": 1.5,
+              "dual_thresholds": [0.8, 1.4], "pi_setpoint": 0.9}  # fmt: skip
+    path = tmp_path / "program.json"
+    path.write_text(json.dumps(record))
+    scen = tmp_path / "tiny.toml"
+    scen.write_text(SCENARIO)
+    out = tmp_path / "programmed"
+    r = CliRunner().invoke(
+        app,
+        ["replay", str(bids_root), "--scenario", str(scen), "--out", str(out), "-q",
+         "--program", str(path)],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    s = json.loads((out / "summary.json").read_text())
+    assert s["programming"]["window_ma"][0][1] == pytest.approx(1.6, abs=1e-6)
+    cmd = _commands(out)
+    for name in s["controllers"]:
+        assert cmd[f"{name}.applied_ma[0]"].max() <= 1.6 + 1e-6, name
+        assert s["controllers"][name]["hard_limit_violations"]["total"] == 0, name
+    a = cmd["cdbs.applied_ma[0]"]
+    np.testing.assert_allclose(a[20:], 1.2, atol=1e-6)  # the program's, not 2.5
+    assert s["controllers"]["single_threshold"]["params"]["threshold"] == [1.5]
+
+
+def test_a_bad_program_is_one_line(bids_root, tmp_path):
+    scen = tmp_path / "tiny.toml"
+    scen.write_text(SCENARIO)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"window_ma": [[2.0, 1.0]]}))
+    msg = _cli_error([str(bids_root), "--scenario", str(scen), "--program", str(bad)])
+    assert "program.window_ma" in msg and "allowed" in msg
+    msg = _cli_error(
+        [str(bids_root), "--scenario", str(scen), "--program", str(tmp_path / "none.json")]
+    )
+    assert "--program" in msg
+    summary = tmp_path / "summary.json"
+    summary.write_text(
+        json.dumps({"programming": {"patients": [{"patient": 3, "window_ma": [[0, 1]]}]}})
+    )
+    msg = _cli_error([str(bids_root), "--scenario", str(scen), "--program", f"{summary}#9"])
+    assert "patient '9'" in msg and "[3]" in msg
