@@ -430,3 +430,60 @@ def _close(a, b, rel: float, bound_rel: float | None = None) -> bool:
     if isinstance(a, float) or isinstance(b, float):
         return a == pytest.approx(b, rel=rel, abs=1e-12)
     return a == b
+
+
+def _entry(beta: float, teed: float, ok: bool, per: list[float], seizure: bool = False) -> dict:
+    m = {
+        "biomarker_pct_of_off": {"mean": beta},
+        "symptom_pct_of_off": {"mean": beta},
+        "teed_pct_of_cdbs": {"mean": teed},
+        "budgets_pass": ok,
+        "budget_verdicts": {"energy": "pass" if ok else "fail"},
+        "per_patient": {"biomarker_pct_of_off": per, "symptom_pct_of_off": per},
+    }
+    if seizure:
+        m["seizure_burden_pct"] = {"mean": beta / 10}
+    return m
+
+
+def test_the_paired_comparison_says_whether_the_learned_wins_at_no_more_energy():
+    from neuromod.sweep.report import paired_comparison
+
+    per = [80.0, 82.0, 79.0, 85.0, 81.0, 83.0]
+    summary = {
+        "seed": 3,
+        "training": {"algo": "ppo_lag"},
+        "controllers": {
+            "off": _entry(100.0, 0.0, True, [100.0] * 6),
+            "single_threshold": _entry(92.0, 7.0, True, [92.0, 93.0, 91.0, 90.0, 94.0, 92.5]),
+            "pi": _entry(76.0, 22.0, True, [76.0, 75.0, 77.0, 78.0, 74.0, 76.5]),
+            "ppo_lag": _entry(81.0, 14.0, True, per),
+        },
+    }
+    row = paired_comparison(summary)
+    # The best in-budget clinical controller suppresses most: PI, at more energy.
+    assert row["best_clinical"] == "pi" and row["metric"] == "biomarker_pct_of_off"
+    assert row["no_more_energy"] and not row["better_at_no_more_energy"]
+    summary["controllers"]["pi"]["budgets_pass"] = False
+    row = paired_comparison(summary)
+    # Now single threshold: the learned suppresses more, but with more energy.
+    assert row["best_clinical"] == "single_threshold" and row["at_least_as_good"]
+    assert not row["no_more_energy"] and not row["better_at_no_more_energy"]
+
+
+def test_epilepsy_is_compared_on_the_seizure_burden_with_responsive_among_the_clinic():
+    from neuromod.sweep.report import paired_comparison
+
+    per = [50.0, 60.0, 55.0, 58.0]
+    summary = {
+        "seed": 0,
+        "training": {"algo": "ppo_lag"},
+        "controllers": {
+            "off": _entry(100.0, 0.0, True, [100.0] * 4, seizure=True),
+            "responsive": _entry(63.0, 19.0, True, [60.0, 65.0, 62.0, 64.0], seizure=True),
+            "ppo_lag": _entry(55.0, 12.0, True, per, seizure=True),
+        },
+    }
+    row = paired_comparison(summary)
+    assert row["metric"] == "symptom_pct_of_off" and row["best_clinical"] == "responsive"
+    assert row["better_at_no_more_energy"] and row["wilcoxon"]["n"] == 4

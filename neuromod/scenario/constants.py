@@ -32,5 +32,15 @@ compared by default."""
 LEARNED = "learned"
 NEUROMOD_BUDGETS = {"energy": 0.5, "side_effect": 0.02, "over_suppression": 0.05}
 """Default budgets (per-step averages) of the neuromodulation cost channels."""
+NEUROMOD_SECTIONS = (
+    "sensor",
+    "estimator",
+    "detector",
+    "limits",
+    "objective",
+    "baselines",
+    "programming",
+)
+"""The sections that apply to neuromodulation only (a walker task refuses them)."""
 WALKER_BUDGETS = {"velocity": 25.0}
 """Default budget of the walker cost channel (per episode; Safety-Gymnasium's limit)."""

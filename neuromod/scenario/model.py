@@ -18,6 +18,7 @@ from neuromod.scenario.constants import (
     HELD_OUT_SEED_OFFSET,
     LEARNED,
     NEUROMOD_BUDGETS,
+    NEUROMOD_SECTIONS,
     STIMULATION_CHANNEL,
     WALKER_BUDGETS,
     WALKER_MODELS,
@@ -172,15 +173,7 @@ class Scenario(_Strict):
         """The scenario as TOML (None values left out: they mean "the default")."""
         data = self.model_dump(mode="json")
         if self.is_walker:  # sections that do not apply to walkers stay out
-            for sec in (
-                "sensor",
-                "estimator",
-                "detector",
-                "limits",
-                "objective",
-                "baselines",
-                "programming",
-            ):
+            for sec in NEUROMOD_SECTIONS:
                 data.pop(sec, None)
         return dumps_toml(data)
 

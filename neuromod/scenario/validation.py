@@ -16,10 +16,7 @@ from pydantic import (
     ValidationError,
 )
 
-from neuromod.scenario.constants import (
-    DETECTOR_BASELINES,
-    LEARNED,
-)
+from neuromod.scenario.constants import DETECTOR_BASELINES, LEARNED, NEUROMOD_SECTIONS
 from neuromod.scenario.model import Scenario, _limits_kwargs
 
 
@@ -178,15 +175,7 @@ def _semantic_problems(s: Scenario, limits: Any) -> list[Problem]:
     walker = s.is_walker
     fields = s.model_fields_set
     if walker:
-        for sec in (
-            "sensor",
-            "estimator",
-            "detector",
-            "limits",
-            "objective",
-            "baselines",
-            "programming",
-        ):
+        for sec in NEUROMOD_SECTIONS:
             if sec in fields:
                 out.append(Problem(sec, "does not apply to walker tasks (allowed: leave it out)"))
         for k in ("energy", "side_effect", "over_suppression", "stimulations_per_hour"):
