@@ -7,13 +7,14 @@ For each seed, the scenario's held-out cohort is built and programmed exactly as
 run did (same calibration, same programming session), and every clinical family is
 evaluated over its main setting, scaled per patient from the patient's own program:
 
-- ``cdbs``: the amplitude at a fraction of the patient's upper limit;
+- ``cdbs``: the amplitude at a multiple of the patient's programmed cDBS amplitude (capped at
+  the upper limit);
 - ``single_threshold``: the programmed threshold times a factor (lower: more stimulation);
 - ``dual_threshold``: both programmed thresholds times a factor;
 - ``pi``: the programmed set-point times a factor;
-- ``responsive`` (with a detector): the burst amplitude at a fraction of the upper limit.
+- ``responsive`` (with a detector): the burst amplitude at a multiple of the programmed one.
 
-The programmed setting itself (fraction or factor 1) is one of the points. Off (no
+The programmed setting itself (factor 1) is one of the points. Off (no
 stimulation, 100 % of off at 0 energy) starts every family's curve. The learned controller's
 point comes from the seed's run in ``benchmarks/results/<scenario>_seeds.json`` (the same
 patients, noise and programs). It lies **outside** a family's frontier when its symptom
@@ -49,21 +50,21 @@ RESULTS = ROOT / "benchmarks" / "results"
 FIGURES = ROOT / "docs" / "figures"
 
 SWEEPS: dict[str, tuple[float, ...]] = {
-    "cdbs": (0.3, 0.45, 0.6, 0.75, 0.9, 1.0),
+    "cdbs": (0.3, 0.45, 0.6, 0.75, 1.0, 1.25),
     "single_threshold": (0.7, 0.85, 1.0, 1.2, 1.5),
     "dual_threshold": (0.6, 0.8, 1.0, 1.25, 1.6),
     "pi": (0.5, 0.75, 1.0, 1.25, 1.6),
     "responsive": (0.4, 0.6, 0.8, 1.0),
 }
-"""Each family's sweep: fractions of the upper limit (amplitudes) or factors of the
-programmed threshold or set-point; 1 is the programmed setting where the setting is one."""
+"""Each family's sweep: factors of the programmed amplitude, threshold or set-point (1: the
+programmed setting; amplitudes capped at the patient's upper limit)."""
 
 
 def swept_program(program: Any, family: str, x: float) -> Any:
     """The patients' program with the family's main setting scaled by ``x``."""
     p = program
     if family in ("cdbs", "responsive"):
-        amp = np.minimum(p.upper_ma * x, p.upper_ma)
+        amp = np.minimum(p.cdbs_ma * x, p.upper_ma)
         return dataclasses.replace(p, cdbs_ma=amp, lower_ma=np.minimum(p.lower_ma, amp))
     if family == "single_threshold":
         return dataclasses.replace(p, single_threshold=p.single_threshold * x)

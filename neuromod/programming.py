@@ -487,9 +487,14 @@ class _PatientSession:
         the hold after the settle time, and whether a side effect lasted its last
         ``delay`` periods. A generator: ``yield from``."""
         target = np.asarray(target, dtype=float)
+        last = None
         for _ in range(100_000):  # ramp (bounded: the shield's ramps always arrive)
-            if self._sent is not None and np.all(np.abs(self._sent[2] - target) <= 1e-12):
+            applied = self._sent[2]
+            if np.all(np.abs(applied - target) <= 1e-12):
                 break
+            if last is not None and np.all(np.abs(applied - last) <= 1e-12):
+                break  # as close as the limits allow (a total-current cap, say)
+            last = np.array(applied, dtype=float)
             self._sent = yield target
         ys, felt = [], []
         for _ in range(periods):

@@ -331,3 +331,25 @@ def test_the_run_table_fits_80_columns(tmp_path):
     assert max(len(line) for line in text.splitlines()) <= 80
     for word in ("biomarker", "TEED", "side", "shield", "budgets", "single_threshold"):
         assert word in text
+
+
+def test_two_channels_under_a_total_current_cap_are_titrated_one_by_one_and_the_session_ends():
+    lim = StimulationLimits(
+        n_channels=2,
+        amplitude_ma=(0.0, 3.0),
+        total_current_ma=3.0,
+        ramp_up_ma_per_s=10.0,
+        ramp_down_ma_per_s=10.0,
+    )
+    lp = PatientLoop("pavlides", n_patients=2, seed=1, cohort=True, limits=lim, calibration_s=10.0)
+    cfg = ProgrammingConfig(**FAST, miss_probability=0.0)
+    prog = program_patients(lp, cfg)
+    theta = lp.patients.side_effect_threshold_ma
+    assert prog.upper_ma.shape == (2, 2)
+    assert np.all(prog.upper_ma <= theta[:, None]) and np.all(prog.cdbs_ma <= prog.upper_ma)
+    assert {h["channel"] for h in prog.holds[0] if h["phase"] == "ascend"} == {0, 1}
+    # Both channels at their upper limits break the 3 mA cap: the hold there takes what the
+    # shield allows instead of ramping for ever.
+    holds = sum(len(h) for h in prog.holds)
+    longest = holds * max(cfg.hold_s, cfg.record_s) + 60.0
+    assert np.all(prog.session_s < longest), (prog.session_s, longest)
