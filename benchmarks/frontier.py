@@ -21,7 +21,11 @@ patients, noise and programs). It lies **outside** a family's frontier when its 
 (beta, or the seizure burden in epilepsy) is below the family's curve at the learned
 controller's energy, the curve interpolated linearly between the family's points on their
 lower convex hull (an intermediate setting is assumed to do as well as the straight line
-between two tested ones, which favours the family).
+between two tested ones, which favours the family). The verdict carries its uncertainty: the
+same comparison is made patient by patient (each patient's own family curve at the learned
+controller's energy for that patient, minus its symptom), and the learned controller is
+*outside* when the 95 % interval of these margins lies above 0, *on the frontier* when it
+holds 0, *inside* when it lies below.
 
 Writes ``benchmarks/results/<scenario>_families_frontier.json`` and
 ``docs/figures/<scenario>_frontier.png``; prints one JSON object last (per seed, the
@@ -133,9 +137,14 @@ def evaluate_seed(name: str, seed: int, families: list[str]) -> dict[str, Any]:
             ctrl = make_controller(fam, getattr(r.baselines, fam), program=prog, **kw)
             m = ev.metrics(ev.evaluate(f"{fam}_{x}", ctrl), s.budget_map())
             metric = metric or paired_metric({"controllers": {"x": m}})
+            per = m.get("per_patient") or {}
             rows.append(
                 {
                     "setting": x,
+                    "per_patient": {
+                        "symptom_pct_of_off": per.get(metric),
+                        "teed_pct_of_cdbs": per.get("teed_pct_of_cdbs"),
+                    },
                     "symptom_pct_of_off": _mean(m, metric),
                     "symptom_ci95": (m.get(metric) or {}).get("ci95"),
                     "teed_pct_of_cdbs": _mean(m, "teed_pct_of_cdbs"),
@@ -166,6 +175,9 @@ def place_learned(seed_doc: dict[str, Any], summary: dict[str, Any] | None) -> N
         "teed_pct_of_cdbs": e,
         "budgets_pass": m.get("budgets_pass"),
     }
+    per = m.get("per_patient") or {}
+    ly = np.asarray(per.get(seed_doc["metric"]) or [], dtype=float)
+    le = np.asarray(per.get("teed_pct_of_cdbs") or [], dtype=float)
     verdicts = {}
     for fam, rows in seed_doc["families"].items():
         pts = [(0.0, 100.0)] + [
@@ -175,12 +187,49 @@ def place_learned(seed_doc: dict[str, Any], summary: dict[str, Any] | None) -> N
         ]
         hull = lower_hull(pts)
         at = frontier_at(hull, e)
-        verdicts[fam] = {
-            "frontier_at_learned_energy": at,
-            "margin_pct_points": at - y,
-            "outside": bool(y < at),
-        }
+        v = {"frontier_at_learned_energy": at, "margin_pct_points": at - y}
+        v.update(patient_margins(rows, ly, le))
+        # Outside when the patients' margins are above 0 on their 95 % lower bound; on the
+        # frontier when the interval holds 0; inside when it lies below.
+        lo, hi = v["margin_ci95"]
+        v["verdict"] = "outside" if lo > 0 else ("inside" if hi < 0 else "on the frontier")
+        v["outside"] = bool(lo > 0)
+        verdicts[fam] = v
     seed_doc["learned_vs_frontier"] = verdicts
+
+
+def patient_margins(rows: list[dict[str, Any]], ly: np.ndarray, le: np.ndarray) -> dict[str, Any]:
+    """Patient by patient (the same patients and noise for every controller): the family's
+    frontier through that patient's own points at the learned controller's energy for that
+    patient, minus the learned controller's symptom; mean and Student-t 95 % interval."""
+    from scipy import stats
+
+    margins = []
+    for i in range(len(ly)):
+        pts = [(0.0, 100.0)]
+        for r in rows:
+            pp = r.get("per_patient") or {}
+            ys, es = pp.get("symptom_pct_of_off"), pp.get("teed_pct_of_cdbs")
+            if ys is None or es is None or i >= len(ys):
+                continue
+            if ys[i] is not None and es[i] is not None and np.isfinite([ys[i], es[i]]).all():
+                pts.append((float(es[i]), float(ys[i])))
+        if len(pts) > 1 and np.isfinite([ly[i], le[i]]).all():
+            margins.append(frontier_at(lower_hull(pts), float(le[i])) - float(ly[i]))
+    d = np.asarray(margins)
+    if d.size < 2:
+        return {
+            "margin_patients": int(d.size),
+            "margin_mean": None,
+            "margin_ci95": [-np.inf, np.inf],
+        }
+    half = float(stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size))
+    mean = float(d.mean())
+    return {
+        "margin_patients": int(d.size),
+        "margin_mean": mean,
+        "margin_ci95": [mean - half, mean + half],
+    }
 
 
 def plot(name: str, doc: dict[str, Any], path: Path) -> None:
@@ -262,7 +311,7 @@ def main() -> None:
         sd = evaluate_seed(args.scenario, seed, families)
         place_learned(sd, by_seed.get(seed))
         docs.append(sd)
-        print(seed, {k: v["outside"] for k, v in (sd.get("learned_vs_frontier") or {}).items()},
+        print(seed, {k: v["verdict"] for k, v in (sd.get("learned_vs_frontier") or {}).items()},
               flush=True)  # fmt: skip
     doc = {
         "scenario": args.scenario,
@@ -284,10 +333,7 @@ def _verdicts(doc: dict[str, Any]) -> dict[str, Any]:
     seeds = {}
     for sd in doc["seeds"]:
         v = sd.get("learned_vs_frontier") or {}
-        seeds[str(sd["seed"])] = {
-            "outside": [f for f, x in v.items() if x["outside"]],
-            "inside": [f for f, x in v.items() if not x["outside"]],
-        }
+        seeds[str(sd["seed"])] = {f: x["verdict"] for f, x in v.items()}
     return {"scenario": doc["scenario"], "seeds": seeds}
 
 
