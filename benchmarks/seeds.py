@@ -213,10 +213,13 @@ def markdown(doc: dict[str, Any]) -> str:
     )
     paired = doc.get("paired")
     if paired:
+        rows_ = paired["rows"]
+        what = "burden" if rows_ and rows_[0].get("metric") == "symptom_pct_of_off" else "beta"
         lines += [
             "",
             "| seed | learned inside every budget | failing budgets (verdict) | comparator "
-            "| learned beta % | its beta % | learned TEED % | its TEED % | median diff. | Wilcoxon p (n) |",
+            f"| learned {what} % | its {what} % | learned TEED % | its TEED % | median diff. "
+            "| Wilcoxon p (n) |",
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in paired["rows"]:
