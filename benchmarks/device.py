@@ -66,16 +66,25 @@ def _policy(loop, seed: int):
     import torch
 
     from neuromod.controllers.learned import LearnedController
+    from neuromod.envs.neuromod_env import action_map
     from neuromod.learn.networks import Actor
 
     torch.manual_seed(seed)
     lim = loop.limits
-    actor = Actor(loop.obs_dim, lim.lower_ma, lim.upper_ma, (64, 64), "tanh")
+    amap = action_map(loop)  # a programmed patient: the policy acts on fractions of the window
+    low, high = (
+        (lim.lower_ma, lim.upper_ma)
+        if amap is None
+        else (np.zeros(lim.n_channels), np.ones(lim.n_channels))
+    )
+    actor = Actor(loop.obs_dim, low, high, (64, 64), "tanh")
     with torch.no_grad():  # commands that move (the initial policy is near-constant)
         for p in actor.parameters():
             p.add_(0.3 * torch.randn_like(p))
     actor.eval()
-    return LearnedController(actor, np.zeros(loop.obs_dim), np.ones(loop.obs_dim), 10.0)
+    return LearnedController(
+        actor, np.zeros(loop.obs_dim), np.ones(loop.obs_dim), 10.0, action_map=amap
+    )
 
 
 def _stack_period(loop, ctrl, shield, z, lfp, applied) -> None:
