@@ -240,8 +240,9 @@ def plot(name: str, doc: dict[str, Any], path: Path) -> None:
 
     seeds = doc["seeds"]
     fams = list(seeds[0]["families"])
-    fig, axes = plt.subplots(1, len(seeds), figsize=(3.2 * len(seeds), 3.2), sharey=True)
-    axes = np.atleast_1d(axes)
+    width = max(3.2 * len(seeds), 6.5)
+    fig, axes = plt.subplots(1, len(seeds), figsize=(width, 3.4), sharey=True, squeeze=False)
+    axes = axes[0]
     colours = dict(zip(fams, ["C0", "C1", "C2", "C3", "C4"], strict=False))
     for ax, sd in zip(axes, seeds, strict=True):
         for fam in fams:
@@ -262,7 +263,10 @@ def plot(name: str, doc: dict[str, Any], path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0].set_ylabel(("seizure burden" if "symptom" in doc["metric"] else "beta") + " % of off")
     axes[-1].legend(fontsize=7)
-    fig.suptitle(f"{name}: clinical families under per-patient programming (square: programmed)")
+    fig.suptitle(
+        f"{name}: clinical families under per-patient programming (square: programmed)",
+        fontsize=9,
+    )
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
