@@ -374,7 +374,7 @@ def float32_floor(x: np.ndarray) -> np.ndarray:
 
 
 # ---- the session ------------------------------------------------------------------------------
-ASCEND, DESCEND, AT_UPPER, AT_LOWER, DONE = "ascend", "descend", "at_upper", "at_lower", "done"
+ASCEND, DESCEND, AT_UPPER, AT_LOWER = "ascend", "descend", "at_upper", "at_lower"
 
 
 def program_patients(
