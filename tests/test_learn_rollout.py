@@ -251,3 +251,47 @@ def test_configs_round_trip_through_plain_data():
         assert LearnerConfig.from_dict(data) == cfg
     with pytest.raises(ConfigError, match=r"learner\.learning_rate"):
         PPOLagConfig.from_dict({"learning_rate": 0.1})
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.9])
+def test_correlated_exploration_noise_is_ar1_with_unit_variance_and_restarts_each_episode(rho):
+    """``noise_correlation``: each env's noise follows eps_t = rho eps_{t-1} + sqrt(1 -
+    rho^2) xi_t, so every sample stays N(mu, sigma^2) given its state (the stored log-
+    probabilities are the policy's), and a new episode starts from a fresh draw."""
+    env = _vec(AutoresetMode.SAME_STEP, n=64, horizon=400)
+    col = Collector(env, AutoresetMode.SAME_STEP, env.metadata["cost_names"])
+    col.reset(seed=0)
+    torch.manual_seed(0)
+    actor = Actor(2, np.zeros(1), np.full(1, 3.0))
+    seen = []
+    real = actor.sample
+
+    def spy(obs, noise):
+        seen.append(noise.clone())
+        return real(obs, noise)
+
+    actor.sample = spy
+    gen = torch.Generator().manual_seed(0)
+    r = col.collect(actor, 400, None, 10.0, gen, "cpu", noise_correlation=rho)
+    eps = torch.stack(seen)[:, :, 0].numpy()  # (T, n)
+    assert abs(eps.std() - 1.0) < 0.05
+    lag1 = np.mean(eps[1:] * eps[:-1]) / np.mean(eps**2)
+    assert abs(lag1 - rho) < 0.03, lag1
+    # The stored log-probabilities are the Gaussian's at the sample actually taken.
+    mu = actor.mean(torch.from_numpy(r.obs[5])).detach()
+    z = (torch.from_numpy(r.actions[5]) - mu) / actor.log_std.exp().detach()
+    assert torch.allclose(z[:, 0], torch.from_numpy(eps[5]), atol=1e-5)
+    # An episode boundary restarts the noise: with 5-step episodes, the first step of an
+    # episode is uncorrelated with the last of the one before, the others are rho apart.
+    env = _vec(AutoresetMode.SAME_STEP, n=64, horizon=5)
+    col = Collector(env, AutoresetMode.SAME_STEP, env.metadata["cost_names"])
+    col.reset(seed=0)
+    seen.clear()
+    col.collect(actor, 400, None, 10.0, gen, "cpu", noise_correlation=rho)
+    eps = torch.stack(seen)[:, :, 0].numpy()
+    pairs = eps[1:] * eps[:-1]
+    first = (np.arange(1, 400) % 5) == 0
+    assert abs(pairs[first].mean()) < 0.05
+    assert abs(pairs[~first].mean() - rho) < 0.05
+    with pytest.raises(ConfigError, match="noise_correlation"):
+        PPOLagConfig(noise_correlation=1.0)

@@ -87,6 +87,14 @@ class LearnerConfig:
     """Hidden-layer nonlinearity."""
     init_log_std: float = -0.5
     """Initial log standard deviation of the Gaussian policy (state-independent)."""
+    noise_correlation: float = 0.0
+    """rho: the exploration noise of successive steps of an env, AR(1):
+    eps_t = rho eps_{t-1} + sqrt(1 - rho^2) xi_t with xi_t ~ N(0, I), restarted with each
+    episode. Every sample is still N(mu, sigma^2) given its state, so the policy and its
+    log-probabilities are unchanged; what changes is that a perturbation persists for about
+    1 / (1 - rho) steps, long enough to move a slow symptom (a beta that responds over
+    hundreds of milliseconds). 0: independent noise per step (the default, bit for bit as
+    before)."""
     action_squash: Literal["tanh", "clip"] = "tanh"
     """How a Gaussian sample a reaches the action box [low, high] (physical units, e.g. mA):
     u = low + (f(a) + 1) / 2 (high - low) with f = tanh or clip(., -1, 1). The shield still
@@ -194,6 +202,7 @@ class LearnerConfig:
         _in_range(self, "gamma", 0.0, 1.0, hi_open=False)
         _in_range(self, "gae_lambda", 0.0, 1.0, hi_open=False)
         _in_range(self, "average_reward_rate", 0.0, 1.0, lo_open=True, hi_open=False)
+        _in_range(self, "noise_correlation", 0.0, 1.0)
         for name in ("critic_lr", "actor_lr", "lambda_lr", "obs_clip", "lambda_max"):
             _positive(self, name)
         for name in ("max_grad_norm", "ent_coef", "lambda_init", "pid_kp", "pid_ki", "pid_kd"):

@@ -84,6 +84,7 @@ class Collector:
         self.ep_return = np.zeros(n)
         self.ep_cost = np.zeros((n, c))
         self.ep_len = np.zeros(n, dtype=np.int64)
+        self.noise: torch.Tensor | None = None  # AR(1) exploration noise carried over steps
 
     def reset(self, seed: int | None) -> None:
         """Start fresh episodes in every env."""
@@ -93,6 +94,7 @@ class Collector:
         self.ep_return[:] = 0.0
         self.ep_cost[:] = 0.0
         self.ep_len[:] = 0
+        self.noise = None
 
     def collect(
         self,
@@ -102,8 +104,11 @@ class Collector:
         obs_clip: float,
         generator: torch.Generator,
         device: torch.device,
+        noise_correlation: float = 0.0,
     ) -> Rollout:
-        """Run ``steps`` steps of every env; ``obs_rms`` (if given) is updated as it goes."""
+        """Run ``steps`` steps of every env; ``obs_rms`` (if given) is updated as it goes.
+        ``noise_correlation``: the AR(1) coefficient of each env's exploration noise across
+        steps (``LearnerConfig.noise_correlation``; 0: independent)."""
         if self.obs is None:
             raise RuntimeError("Collector.reset must come before collect")
         n, c = self.n, len(self.cost_names)
@@ -134,6 +139,11 @@ class Collector:
                 obs_rms.update(self.obs)
             obs_n = normalise(self.obs)
             noise = torch.randn((n, act_dim), generator=generator)
+            if noise_correlation > 0.0:
+                rho = float(noise_correlation)
+                if self.noise is not None:
+                    noise = rho * self.noise + (1.0 - rho * rho) ** 0.5 * noise
+                self.noise = noise
             a, logp, u = actor.sample(
                 torch.from_numpy(obs_n).to(device), noise.to(device, non_blocking=True)
             )
@@ -163,6 +173,9 @@ class Collector:
 
             self._add_to_episodes(r.rewards[t], cost, valid, ended, r.episodes)
             self.obs = next_obs
+            if self.noise is not None and ended.any():  # a new episode, a fresh draw
+                fresh = torch.randn((int(ended.sum()), act_dim), generator=generator)
+                self.noise[torch.from_numpy(ended)] = fresh
 
         self._check_obs(self.obs, steps)
         r.last_obs = normalise(self.obs)
@@ -256,6 +269,7 @@ class Collector:
             "ep_return": torch.from_numpy(self.ep_return.copy()),
             "ep_cost": torch.from_numpy(self.ep_cost.copy()),
             "ep_len": torch.from_numpy(self.ep_len.copy()),
+            "noise": None if self.noise is None else self.noise.clone(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -264,6 +278,8 @@ class Collector:
         self.ep_return = state["ep_return"].numpy().copy()
         self.ep_cost = state["ep_cost"].numpy().copy()
         self.ep_len = state["ep_len"].numpy().copy()
+        noise = state.get("noise")
+        self.noise = None if noise is None else noise.clone()
 
 
 @dataclass

@@ -213,7 +213,13 @@ def _learn(
 
         # 1. Collect.
         rollout = collector.collect(
-            actor, cfg.rollout_steps, obs_rms, cfg.obs_clip, generator, device
+            actor,
+            cfg.rollout_steps,
+            obs_rms,
+            cfg.obs_clip,
+            generator,
+            device,
+            noise_correlation=cfg.noise_correlation,
         )
         env_steps += rollout.steps
 
