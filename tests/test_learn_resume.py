@@ -61,18 +61,6 @@ CASES = {
         budgets={"energy": 0.1},
         anneal_lr=True,
     ),
-    # PPO-Lag with exploration noise correlated across steps: the noise carried from one
-    # rollout into the next is part of the checkpoint.
-    "ppo_lag-correlated-noise": PPOLagConfig(
-        total_env_steps=8 * 32 * 4,
-        num_envs=8,
-        rollout_steps=32,
-        update_epochs=2,
-        num_minibatches=2,
-        accountant="pid",
-        budgets={"energy": 0.1},
-        noise_correlation=0.9,
-    ),
     # A2C-Lag with every rollout reseeded (the mode for envs that do not pickle).
     "a2c_lag-reseed": A2CLagConfig(
         total_env_steps=8 * 16 * 4,
@@ -83,6 +71,13 @@ CASES = {
         average_reward=True,
     ),
 }
+
+
+# PPO-Lag with exploration noise correlated across steps: the noise carried from one rollout
+# into the next is part of the checkpoint.
+CASES["ppo_lag-correlated-noise"] = replace(
+    CASES["ppo_lag-pickle"], noise_correlation=0.9, anneal_lr=False
+)
 
 
 @pytest.mark.parametrize("case", list(CASES))
