@@ -353,3 +353,21 @@ def test_two_channels_under_a_total_current_cap_are_titrated_one_by_one_and_the_
     holds = sum(len(h) for h in prog.holds)
     longest = holds * max(cfg.hold_s, cfg.record_s) + 60.0
     assert np.all(prog.session_s < longest), (prog.session_s, longest)
+
+
+def test_the_evaluation_audits_each_patients_programmed_top_as_the_windows_top():
+    """An applied amplitude above a patient's programmed upper limit breaks ``amplitude_max``
+    (and the ramp ceiling, clipped to that top), as one above the stimulator's top does;
+    the same amplitude inside the stimulator's window is no violation without a program."""
+    from neuromod.runner.audit import _audit_rows
+    from neuromod.runner.metrics import Accumulator
+
+    prev = np.array([[1.5], [1.9]])
+    applied = np.array([[1.6], [2.0]])  # over its programmed top; at it
+    acc = Accumulator(2, 3)
+    _audit_rows(LIMITS, 10.0, prev, applied, acc, np.array([[1.5], [2.0]]))
+    assert acc.violations.tolist() == [2.0, 0.0]
+    assert acc.violation_kinds == {"amplitude_max": 1, "ramp_up": 1}
+    plain = Accumulator(2, 3)
+    _audit_rows(LIMITS, 10.0, prev, applied, plain)
+    assert plain.violations.tolist() == [0.0, 0.0] and plain.violation_kinds == {}

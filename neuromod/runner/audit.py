@@ -12,20 +12,27 @@ from neuromod.runner.metrics import Accumulator
 
 
 def _audit_rows(
-    limits: Any, dt_s: float, prev: np.ndarray, applied: np.ndarray, acc: Accumulator
+    limits: Any,
+    dt_s: float,
+    prev: np.ndarray,
+    applied: np.ndarray,
+    acc: Accumulator,
+    upper_ma: np.ndarray | None = None,
 ) -> None:
+    """Count the hard-limit violations of ``applied`` (n, C) into ``acc``; ``upper_ma``:
+    each patient's programmed upper limit (n, C), audited as the window's top."""
     from safety.audit import count_violations
 
-    total = count_violations(limits, dt_s, prev, applied)
+    total = count_violations(limits, dt_s, prev, applied, upper_ma)
     if total["total"] == 0:
         return
     for kind, v in total.items():
         if kind != "total" and v:
             acc.violation_kinds[kind] = acc.violation_kinds.get(kind, 0) + int(v)
     for i in range(applied.shape[0]):  # rare: attribute to patients
-        acc.violations[i] += count_violations(limits, dt_s, prev[i : i + 1], applied[i : i + 1])[
-            "total"
-        ]
+        top = None if upper_ma is None else upper_ma[i : i + 1]
+        row = count_violations(limits, dt_s, prev[i : i + 1], applied[i : i + 1], top)
+        acc.violations[i] += row["total"]
 
 
 def _box_violations(shield: Any, prev: np.ndarray | None, applied: np.ndarray) -> int:

@@ -115,9 +115,10 @@ class NeuromodEvaluator:
                 # What the patient model received this period (the env reports it), audited
                 # against what it received the period before.
                 applied = np.asarray(info.get("applied_ma", sh["applied"]), dtype=float)
-                _audit_rows(self.limits, self.dt_s, prev, applied, acc)
-                if self.program is not None:
-                    _audit_program(self.program.upper_ma, proposed, applied, acc)
+                tops = None if self.program is None else self.program.upper_ma
+                _audit_rows(self.limits, self.dt_s, prev, applied, acc, tops)
+                if tops is not None:
+                    _count_above_program(tops, proposed, acc)
                 prev = applied
                 bm = np.asarray(info["biomarker_norm"], float)
                 acc.steps += 1
@@ -336,22 +337,12 @@ class NeuromodEvaluator:
         return out
 
 
-def _audit_program(
-    upper_ma: np.ndarray, proposed: np.ndarray, applied: np.ndarray, acc: Accumulator
-) -> None:
-    """The programmed upper limits, audited apart from the shield: an applied amplitude
-    above a patient's limit is a violation (``by_limit["programmed_upper"]``); a proposal
-    above it counts in ``above_program`` (what the shield projected for that reason)."""
-    tol = 1e-9
-    over = np.any(applied > upper_ma + tol, axis=1)
-    if over.any():
-        acc.violations += over
-        acc.violation_kinds["programmed_upper"] = acc.violation_kinds.get(
-            "programmed_upper", 0
-        ) + int(over.sum())
+def _count_above_program(upper_ma: np.ndarray, proposed: np.ndarray, acc: Accumulator) -> None:
+    """Periods in which a proposal asked for more than the patient's programmed upper limit
+    (``above_program``: what the shield projected for that reason; the applied amplitude
+    is audited against the limit by :func:`~neuromod.runner.audit._audit_rows`)."""
     with np.errstate(invalid="ignore"):
-        asked = np.any(~(proposed <= upper_ma + tol), axis=1)
-    acc.above_program += asked
+        acc.above_program += np.any(~(proposed <= upper_ma + 1e-9), axis=1)
 
 
 def _fallback_name(code: int) -> str | None:
