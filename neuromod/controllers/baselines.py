@@ -232,14 +232,10 @@ class _Baseline:
         """The resolved parameters (rates after the limits), for summaries."""
         return {}
 
-    programmed: tuple[str, ...] = ()
-    """The settings that came from the patients' program (empty: the table's)."""
-
     def apply_program(self, settings: dict[str, np.ndarray]) -> None:
         """Take per-patient settings (arrays with one row per patient); see the module doc."""
         for k, v in settings.items():
             self._set_programmed(k, np.array(v, dtype=float))
-        self.programmed = tuple(settings)
 
     def _set_programmed(self, key: str, value: np.ndarray) -> None:
         raise ValueError(f"{self.name} takes no programmed {key!r}")
