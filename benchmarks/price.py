@@ -28,21 +28,41 @@ lambda_max]), ``ours`` (anti-windup and the error clipped to [-1, 1]: the TD3-La
 ``ours_window10`` (ours on the mean of the last 10 episodes: the walker benchmark's
 setting), ``omnisafe`` (Adam on lambda, lr 0.01 per epoch, warm-up 200 epochs, 10-episode
 window, raw units). Prints one JSON object last.
+
+    python benchmarks/price.py --defaults
+
+The on-policy defaults (issue 29): a replay, no learner. The accountant of PPO-Lag with the
+quickstart's [learner.config] (kp 0.2, ki 0.05, margin 0.1; the other gains PPO-Lag's
+defaults) is fed the side-effect channel's cost, in budget units, for 40 updates: 5 updates at
+5 times the budget, then 35 at 0 (or at half the budget). Reported per variant: lambda's peak
+and the first update (counted from the run's start) at which lambda is below 0.01 again; a
+constant cost at the aim (error 0) and at the budget, where lambda above its value without
+the derivative term is the derivative's kick; a cap the P term can reach (lambda_max = 1,
+40 updates at 5 times the budget, then 40 at 0), where the integral winds up; the error
+clip swept with the other fixes on; and A2C-Lag's defaults on the same replay in the same env
+steps (16 updates per PPO-Lag update). Variants: ``today`` (the rule before issue 29: error
+unclipped, cost EMA and its history from 0, integral clamped to [0, lambda_max]), each fix
+alone, and ``fixed`` (all three: the shipped accountant, checked value for value). Writes
+``benchmarks/results/price_defaults.json`` and prints it last.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import sys
+import tomllib
 from collections import deque
+from dataclasses import fields, replace
+from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from benchmarks._common import machine, today  # noqa: E402
+from benchmarks._common import commit, machine, today  # noqa: E402
 from safety import Accountant, PIDGains  # noqa: E402
 
 BUDGET = 25.0
@@ -141,11 +161,204 @@ def windup(rule: str) -> dict[str, float]:
     return {"peak_lambda": round(peak, 2), "epochs_to_unwind_below_1": n}
 
 
+# ---- the on-policy defaults (issue 29) --------------------------------------------------------
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results" / "price_defaults.json"
+BELOW = 0.01
+"""lambda is "back" once it is below this."""
+
+
+class Variant(Accountant):
+    """The PID rule with each issue-29 fix on or off; all on is the shipped accountant."""
+
+    d_first: bool = True
+    """The cost EMA and its history start at the first cost (off: at 0, as before)."""
+    anti_windup: bool = True
+    """The integral rises only into the room P and D leave under the cap (off: [0, cap])."""
+
+    @classmethod
+    def of(cls, base: Accountant, *, d_first: bool, anti_windup: bool) -> Variant:
+        v = cls.__new__(cls)
+        v.__dict__.update(copy.deepcopy(base.__dict__))
+        v.d_first, v.anti_windup = d_first, anti_windup
+        return v
+
+    def _pid_step(self, err, costs, valid):
+        g = self.pid
+        self._pid_p = np.where(valid, g.p_ema * self._pid_p + (1 - g.p_ema) * err, self._pid_p)
+        if self.d_first:
+            fresh = valid & ~self._pid_started
+            self._pid_c = np.where(fresh, costs, self._pid_c)
+            for h in self._pid_hist:
+                h[fresh] = costs[fresh]
+            self._pid_started = self._pid_started | fresh
+        oldest = self._pid_hist[0] if self._pid_hist else self._pid_c.copy()
+        if self.d_first:  # the same EMA as an increment: a constant cost leaves C exactly
+            c = self._pid_c + (1 - g.d_ema) * (costs - self._pid_c)
+        else:
+            c = g.d_ema * self._pid_c + (1 - g.d_ema) * costs
+        self._pid_c = np.where(valid, c, self._pid_c)
+        d = np.maximum(0.0, self._pid_c - oldest)
+        self._pid_hist.append(self._pid_c.copy())
+        held = g.kp * self._pid_p + g.kd * d
+        top = self.lambda_max
+        if self.anti_windup:
+            top = np.maximum(self._pid_i, np.clip(self.lambda_max - held, 0.0, self.lambda_max))
+        self._pid_i = np.where(valid, np.clip(self._pid_i + g.ki * err, 0.0, top), self._pid_i)
+        return held + self._pid_i
+
+
+def quickstart_config(algo: str = "ppo_lag", **over):
+    """The learner config of ``scenarios/quickstart.toml`` (its price fields; for A2C-Lag,
+    whose gains are per 16-step rollout, only its margin) on ``algo``'s defaults, and the
+    quickstart's budgets."""
+    from neuromod.learn import A2CLagConfig, PPOLagConfig
+
+    scen = tomllib.loads((ROOT / "scenarios" / "quickstart.toml").read_text())
+    cls = {"ppo_lag": PPOLagConfig, "a2c_lag": A2CLagConfig}[algo]
+    names = {f.name for f in fields(cls)}
+    price = {
+        k: v
+        for k, v in scen["learner"].get("config", {}).items()
+        if k in names
+        and (k == "budget_margin" or (algo == "ppo_lag" and k.startswith(("pid_", "lambda_"))))
+    }
+    return replace(cls(**price), accountant="pid", **over), dict(scen["budgets"])
+
+
+VARIANTS = {
+    "today": {"clip": None, "d_first": False, "anti_windup": False},
+    "error_clip_1": {"clip": 1.0, "d_first": False, "anti_windup": False},
+    "d_from_first_cost": {"clip": None, "d_first": True, "anti_windup": False},
+    "anti_windup_at_lambda_cap": {"clip": None, "d_first": False, "anti_windup": True},
+    "fixed": {"clip": 1.0, "d_first": True, "anti_windup": True},
+}
+
+
+def variant(name: str, algo: str = "ppo_lag", clip: object = "default", **over) -> Accountant:
+    """The side-effect channel's accountant for one variant (costs in budget units)."""
+    from neuromod.learn.lagrangian import make_accountant
+
+    v = VARIANTS[name]
+    cfg, budgets = quickstart_config(algo, **over)
+    cfg = replace(cfg, lambda_error_clip=v["clip"] if clip == "default" else clip)
+    base = make_accountant(cfg, {"side_effect": budgets["side_effect"]})
+    return Variant.of(base, d_first=v["d_first"], anti_windup=v["anti_windup"])
+
+
+def replay(acc: Accountant, costs: list[float]) -> list[float]:
+    """lambda after each update, the costs given in budget units (the learner's)."""
+    return [acc.update([c])["side_effect"] for c in costs]
+
+
+def burst(after: float, n: int = 5, total: int = 40, scale: int = 1) -> list[float]:
+    """``n`` updates at 5 times the budget, then ``after`` times it, ``total`` in all."""
+    return [5.0] * (n * scale) + [after] * ((total - n) * scale)
+
+
+def summary(lams: list[float], start: int) -> dict[str, object]:
+    """Peak, its update, and the first update from ``start`` on (1-based) with lambda < 0.01."""
+    back = next((i + 1 for i in range(start, len(lams)) if lams[i] < BELOW), None)
+    peak = int(np.argmax(lams))
+    return {"peak": round(max(lams), 3), "peak_update": peak + 1, "back_below_0.01": back}
+
+
+def defaults_replay() -> dict[str, object]:
+    from neuromod.learn import PPOLagConfig
+    from neuromod.learn.lagrangian import make_accountant
+
+    cfg, budgets = quickstart_config()
+    out: dict[str, object] = {
+        "settings": {
+            "source": "scenarios/quickstart.toml [learner.config] on PPOLagConfig's defaults",
+            "channel": "side_effect",
+            "budget": budgets["side_effect"],
+            **{f: getattr(cfg, f) for f in ("pid_kp", "pid_ki", "pid_kd", "pid_p_ema")},
+            **{f: getattr(cfg, f) for f in ("pid_d_ema", "pid_d_delay", "budget_margin")},
+            "lambda_max": cfg.lambda_max,
+            "below": BELOW,
+        },
+        "variants": {
+            k: {
+                "lambda_error_clip": v["clip"],
+                "d_first": v["d_first"],
+                "anti_windup": v["anti_windup"],
+            }
+            for k, v in VARIANTS.items()
+        },
+    }
+    aim = 1.0 - cfg.budget_margin
+    cases: dict[str, dict[str, object]] = {}
+    for name in VARIANTS:
+        row: dict[str, object] = {}
+        for label, after in (("burst_then_zero", 0.0), ("burst_then_half", 0.5)):
+            row[label] = summary(replay(variant(name), burst(after)), 5)
+        for label, c in (("constant_at_aim", aim), ("constant_at_budget", 1.0)):
+            lams = replay(variant(name), [c] * 40)
+            flat = replay(variant(name, pid_kd=0.0), [c] * 40)  # the same without D
+            kick = [a - b for a, b in zip(lams, flat, strict=True)]
+            row[label] = {
+                "lambda_first_5": [round(x, 4) for x in lams[:5]],
+                "derivative_kick_max": round(max(kick), 4),
+                "updates_with_kick_over_1e-4": int(sum(k > 1e-4 for k in kick)),
+            }
+        acc = variant(name, lambda_max=1.0)
+        lams = replay(acc, burst(0.0, n=40, total=80))
+        row["cap_1_burst_40_then_zero"] = {
+            **summary(lams, 40),
+            "updates_at_cap_after_the_burst": int(sum(x >= 1.0 for x in lams[40:])),
+        }
+        a2c = summary(replay(variant(name, algo="a2c_lag"), burst(0.0, scale=16)), 80)
+        b = a2c["back_below_0.01"]
+        a2c["back_in_ppo_updates"] = None if b is None else round(b / 16, 2)
+        row["a2c_burst_then_zero"] = a2c
+        cases[name] = row
+    out["cases"] = cases
+    sweep = {}
+    for c in (None, 2.0, 1.5, 1.0, aim, 0.5):
+        key = "none" if c is None else f"{c:g}"
+        sweep[key] = {
+            "burst_then_zero": summary(replay(variant("fixed", clip=c), burst(0.0)), 5),
+            "burst_then_half": summary(replay(variant("fixed", clip=c), burst(0.5)), 5),
+            "lambda_after_20_at_1.5x": round(replay(variant("fixed", clip=c), [1.5] * 20)[-1], 4),
+        }
+    out["error_clip_sweep_with_the_other_fixes"] = sweep
+    # The shipped accountant, with PPO-Lag's default clip, is the "fixed" variant exactly.
+    shipped = make_accountant(
+        replace(cfg, lambda_error_clip=PPOLagConfig().lambda_error_clip),
+        {"side_effect": budgets["side_effect"]},
+    )
+    for costs in (burst(0.0), burst(0.5), [aim] * 40, [1.0] * 40):
+        want = replay(variant("fixed"), costs)
+        got = replay(copy.deepcopy(shipped), costs)
+        assert got == want, ("the shipped accountant is not the 'fixed' variant", got, want)
+    out["shipped_equals_fixed"] = True
+    out["ppo_lag_default_lambda_error_clip"] = PPOLagConfig().lambda_error_clip
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="(the JSON object is always printed)")
     ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument(
+        "--defaults",
+        action="store_true",
+        help="the on-policy defaults' replay (issue 29), saved to " + str(RESULTS.name),
+    )
     args = ap.parse_args()
+    if args.defaults:
+        res = defaults_replay()
+        for name, row in res["cases"].items():
+            print(
+                f"{name:>26}: burst then 0 {row['burst_then_zero']}, then 0.5x "
+                f"{row['burst_then_half']}, kick at the aim "
+                f"{row['constant_at_aim']['derivative_kick_max']}"
+            )
+        res.update(machine=machine(), date=today(), commit=commit())
+        RESULTS.write_text(json.dumps(res, indent=1) + "\n")
+        print(json.dumps(res))
+        return
     rules = ["legacy", "anti_windup", "ours", "ours_window10", "omnisafe"]
     out = {}
     for rule in rules:

@@ -11,22 +11,38 @@ does the same), and the accountant moves lambda, once per policy update, by one 
 
 * projected dual ascent:  lambda <- max(0, lambda + eta (J_c - d))  (optionally an Adam step
   on the same gradient, as OmniSafe does), clamped at ``lambda_max``;
-* the PID Lagrangian (Stooke, Achiam & Abbeel 2020, ICML, Algorithm 2):
+* the PID Lagrangian (Stooke, Achiam & Abbeel 2020, ICML, Algorithm 2, with OmniSafe's EMA
+  smoothing of the P and D terms), as this code computes it:
 
-      Delta_t = clip(J_c,t - d, -e, e)                           (e: ``error_clip``)
-      P_t = a_p P_{t-1} + (1 - a_p) Delta_t                     (EMA of the error)
-      I_t = min(lambda_max, max(0, I_{t-1} + K_i Delta_t))      (integral, anti-windup)
-      C_t = a_d C_{t-1} + (1 - a_d) J_c,t                       (EMA of the cost)
-      D_t = max(0, C_t - C_{t-delay})                           (only rising cost counts)
+      e_t = clip(J_c,t - d, -c, c)                  (c: ``error_clip``; None: unclipped)
+      P_t = a_p P_{t-1} + (1 - a_p) e_t              (EMA of the error, P_0 = 0)
+      C_t = a_d C_{t-1} + (1 - a_d) J_c,t            (EMA of the cost, C_0 = J_c,1)
+      D_t = max(0, C_t - C_{max(0, t-delay)})        (only a rising cost counts; D_1 = 0)
+      R_t = lambda_max - K_p P_t - K_d D_t           (the room P and D leave under the cap)
+      I_t = clip(I_{t-1} + K_i e_t, 0, min(lambda_max, max(I_{t-1}, R_t)))   (I_0 = init)
       lambda_t = min(lambda_max, max(0, K_p P_t + I_t + K_d D_t))
 
-Two guards keep the price from winding up (``docs/learner.md`` measures both):
+  t counts the updates after ``warmup``; C_0, and so D, start per channel at its first valid
+  cost.
 
-* **anti-windup**: the PID integral is clamped to [0, lambda_max], so once lambda sits at its
-  cap the integral stops growing, and it never holds more than the cap can use;
+Three guards keep the price from winding up or kicking (``docs/learner.md`` measures them):
+
+* **anti-windup** (conditional integration): the integral rises only as far as the room P
+  and D leave under ``lambda_max``, so it stops growing once lambda is at its cap, and it
+  never holds more than the cap can use: lambda leaves the cap as soon as the error turns
+  negative (unless P or D are still rising). The bound never pushes the integral down (a spike of P or D that
+  takes lambda to the cap leaves the integral as it was), and the integral stays in [0,
+  lambda_max]. Stooke et al. and OmniSafe keep their integral only >= 0; this is the usual
+  clamping anti-windup of a PID controller (Astrom & Murray 2008, Feedback Systems, ch. 10).
+* **a derivative from the first cost**: the cost EMA and its history start at the first cost
+  (Stooke et al.'s and OmniSafe's start at 0, so a constant cost reads as rising until its
+  EMA has converged and the history has filled, and kicks lambda up by as much as K_d times
+  the cost); a constant cost has no derivative from the first update on. The integral starts at the
+  initial multiplier (as OmniSafe's ``pid_i = lagrangian_multiplier_init``), so a cost at
+  the budget keeps lambda where it started.
 * **a symmetric error** (``error_clip``): with costs divided by their budgets (d = 1) the raw
   error J_c / d - 1 lies in [-1, inf): one bad episode at 40 times the budget pushes lambda
-  up as much as 40 episodes at zero cost pull it down. Clipping it to [-e, e] (e = 1 for
+  up as much as 40 episodes at zero cost pull it down. Clipping it to [-c, c] (c = 1 for
   budget-normalised costs) makes rising and falling equally fast. Both dual ascent and the
   PID terms see the clipped error (the derivative term reads the cost itself, unclipped,
   but only rises).
@@ -99,6 +115,8 @@ _STATE_KEYS = (
     "n_updates",
     "ledger",
 )
+_OPTIONAL_KEYS = ("pid_started",)
+"""State keys a checkpoint written before they existed may lack (defaults on load)."""
 
 
 class CostError(ValueError):
@@ -252,8 +270,11 @@ class Accountant:
         self._adam_m = np.zeros(k)
         self._adam_v = np.zeros(k)
         self._pid_p = np.zeros(k)
-        self._pid_i = np.zeros(k)
+        # The integral holds the price: it starts at the initial multiplier (PID only).
+        self._pid_i = self._lam.copy() if method == "pid" else np.zeros(k)
         self._pid_c = np.zeros(k)
+        self._pid_started = np.zeros(k, dtype=bool)
+        """Per channel: has the PID seen a valid cost (C_0 and its history are set from it)?"""
         self._pid_hist: deque[np.ndarray] = deque(maxlen=self.pid.d_delay)
         self.n_updates = 0
         self.ledger: list[LedgerEntry] = []
@@ -385,15 +406,28 @@ class Accountant:
         g = self.pid
         p = _sat(g.p_ema * self._pid_p + (1 - g.p_ema) * err)
         self._pid_p = np.where(valid, p, self._pid_p)
-        # Anti-windup: the integral never holds more than the multiplier can use.
-        integral = np.clip(self._pid_i + g.ki * err, 0.0, self.lambda_max)
-        self._pid_i = np.where(valid, integral, self._pid_i)
-        c = _sat(g.d_ema * self._pid_c + (1 - g.d_ema) * costs)
+        # The derivative starts from each channel's first cost (C_0 = J_1, and the history
+        # reads C_0 before it): a constant cost never looks like a rising one.
+        fresh = valid & ~self._pid_started
+        if fresh.any():
+            self._pid_c = np.where(fresh, costs, self._pid_c)
+            for h in self._pid_hist:
+                h[fresh] = costs[fresh]
+            self._pid_started = self._pid_started | fresh
+        oldest = self._pid_hist[0] if self._pid_hist else self._pid_c.copy()
+        # a_d C + (1 - a_d) J written as an increment: a constant cost leaves C exactly as it is
+        c = _sat(self._pid_c + (1 - g.d_ema) * (costs - self._pid_c))
         self._pid_c = np.where(valid, c, self._pid_c)
-        oldest = self._pid_hist[0] if self._pid_hist else np.zeros_like(self._pid_c)
         d = _sat(np.maximum(0.0, self._pid_c - oldest))
         self._pid_hist.append(self._pid_c.copy())
-        return _sat(g.kp * self._pid_p) + self._pid_i + _sat(g.kd * d)
+        held = _sat(g.kp * self._pid_p) + _sat(g.kd * d)
+        # Anti-windup: the integral rises only into the room P and D leave under the cap, so
+        # it stops growing once lambda is there; the bound never lowers it.
+        room = np.clip(self.lambda_max - held, 0.0, self.lambda_max)
+        top = np.maximum(self._pid_i, room)
+        integral = np.clip(self._pid_i + g.ki * err, 0.0, top)
+        self._pid_i = np.where(valid, integral, self._pid_i)
+        return held + self._pid_i
 
     # ---- persistence -------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -408,6 +442,7 @@ class Accountant:
             "pid_i": self._pid_i.tolist(),
             "pid_c": self._pid_c.tolist(),
             "pid_hist": [h.tolist() for h in self._pid_hist],
+            "pid_started": self._pid_started.tolist(),
             "n_updates": self.n_updates,
             "ledger": [asdict(e) for e in self.ledger],
         }
@@ -425,10 +460,11 @@ class Accountant:
         missing = [k for k in _STATE_KEYS if k not in state]
         if missing:
             raise ValueError(f"accountant state: {missing[0]} is missing")
-        unknown = [k for k in state if k not in _STATE_KEYS]
+        allowed_keys = _STATE_KEYS + _OPTIONAL_KEYS
+        unknown = [k for k in state if k not in allowed_keys]
         if unknown:
             raise ValueError(
-                f"accountant state: unknown key {unknown[0]!r} (allowed: {', '.join(_STATE_KEYS)})"
+                f"accountant state: unknown key {unknown[0]!r} (allowed: {', '.join(allowed_keys)})"
             )
         names = state["names"]
         if not isinstance(names, Sequence) or isinstance(names, str):
@@ -459,6 +495,20 @@ class Accountant:
                 f"(allowed: at most {delay}, pid.d_delay)"
             )
         rows = [_vector(h, f"pid_hist[{j}]", k, "a finite number") for j, h in enumerate(hist)]
+        # A state saved before "pid_started" existed: a PID that has stepped (its history is
+        # not empty) carries on from its cost EMA as it was; one that has not starts afresh.
+        started = state.get("pid_started", [bool(rows)] * k)
+        if not _is_list(started) or len(started) != k:
+            raise ValueError(
+                f"accountant state: pid_started = {_short(started)} is not allowed "
+                f"(allowed: a list of {k} booleans, one per channel)"
+            )
+        for i, v in enumerate(started):
+            if not isinstance(v, bool | np.bool_):
+                raise ValueError(
+                    f"accountant state: pid_started[{i}] = {v!r} is not allowed "
+                    "(allowed: true or false)"
+                )
         n = state["n_updates"]
         if not (_is_int(n) and n >= 0):
             raise ValueError(
@@ -480,6 +530,7 @@ class Accountant:
         self._pid_i = vec["pid_i"]
         self._pid_c = vec["pid_c"]
         self._pid_hist = deque(rows, maxlen=delay)
+        self._pid_started = np.array([bool(v) for v in started], dtype=bool)
         self.n_updates = int(n)
         self.ledger = ledger
 

@@ -34,12 +34,14 @@ def test_dual_ascent_is_projected_gradient_ascent():
 def test_pid_rule_matches_a_hand_computed_sequence():
     gains = PIDGains(kp=1.0, ki=0.5, kd=2.0, p_ema=0.5, d_ema=0.5, d_delay=1)
     acc = Accountant({"c": 1.0}, method="pid", pid=gains)
-    # Worked by hand from the update rule in safety/accountant.py's docstring:
-    # t1: D=2 P=1 I=1 C=1.5 D=1.5 -> 1 + 1 + 3 = 5
-    # t2: D=1 P=1 I=1.5 C=1.75 D=0.25 -> 1 + 1.5 + 0.5 = 3
-    # t3: D=-.5 P=.25 I=1.25 C=1.125 D=0 -> 1.5
-    got = [acc.update([c])["c"] for c in (3.0, 2.0, 0.5)]
-    assert got == pytest.approx([5.0, 3.0, 1.5])
+    # Worked by hand from the update rule in safety/accountant.py's docstring (e the error;
+    # the cost EMA starts at the first cost, C_0 = 1, so the first update has no derivative):
+    # t1: e=0 P=0 I=0 C=1 D=0 -> 0
+    # t2: e=2 P=1 I=1 C=2 D=2-1=1 -> 1 + 1 + 2 = 4
+    # t3: e=1 P=1 I=1.5 C=2 D=0 -> 1 + 1.5 = 2.5
+    # t4: e=-.5 P=.25 I=1.25 C=1.25 D=0 -> 1.5
+    got = [acc.update([c])["c"] for c in (1.0, 3.0, 2.0, 0.5)]
+    assert got == pytest.approx([0.0, 4.0, 2.5, 1.5])
 
 
 def test_pid_multiplier_is_clamped_at_zero_and_at_its_maximum():

@@ -151,11 +151,15 @@ class LearnerConfig:
     """With ``lambda_optimizer="adam"``: the error that feeds Adam's moments is clipped to
     +-this times the budget (in the accountant's units), so one outlier episode cannot freeze
     the price for thousands of updates (safety.accountant). None: plain Adam."""
-    lambda_error_clip: float | None = None
-    """The budget error J_c - d the multiplier update sees is clipped to +-this (in the
-    accountant's units: 1 with ``cost_scale="budget"`` makes rising and falling equally fast,
-    as J_c / d - 1 is otherwise at least -1 but unbounded above). None: unclipped (the
-    on-policy neuromodulation defaults, kept until their 5-seed sweep; docs/learner.md)."""
+    lambda_error_clip: float | None = 1.0
+    """The budget error J_c / d - (1 - budget_margin) the multiplier update sees is clipped to
+    +-this (in the accountant's units; with ``cost_scale="budget"`` 1 is one budget, and
+    makes rising and falling about equally fast, as the error is otherwise at least -(1 -
+    margin) but unbounded above). It touches only costs above (2 - margin) budgets. Measured
+    on a replay of the quickstart's price (``benchmarks/price.py --defaults``; 5 updates at 5
+    times the budget, then none): before issue 29 (unclipped) lambda peaked at 1.87 and was
+    back under 0.01 only at update 24 of 40; clipped at 1 it peaks at 0.44 and is back at
+    update 8 (docs/benchmarks.md). None: unclipped (the default before issue 29)."""
     lambda_warmup: int = 0
     """Updates whose costs are recorded before the multipliers move (they stay at
     ``lambda_init``)."""
