@@ -20,7 +20,7 @@ To add a model, subclass :class:`PatientModel` and implement the four hooks
 
 from __future__ import annotations
 
-import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
 
@@ -85,7 +85,7 @@ class PatientModel:
         sensor: Sensor | None = None,
         variability: bool = False,
         patient_ids: list[int] | np.ndarray | None = None,
-        param_scale: dict[str, float] | None = None,
+        param_scale: dict[str, float | Sequence[float] | np.ndarray] | None = None,
         **overrides: Any,
     ) -> None:
         if patient_ids is None:
@@ -119,12 +119,29 @@ class PatientModel:
                 f"known: {sorted(self.params)}"
             )
         # A population shifted away from the one drawn (robustness checks): each patient's
-        # drawn (or overridden) value times the factor, so the cohort's spread is kept.
-        self.param_scale = {k: float(v) for k, v in (param_scale or {}).items()}
-        for key, factor in self.param_scale.items():
-            if not (math.isfinite(factor) and factor > 0):
-                raise ValueError(f"param_scale.{key} must be positive and finite, got {factor}")
-            self.params[key] = self.params[key] * factor
+        # drawn (or overridden) value times the factor, so the cohort's spread is kept. A
+        # factor is one number for every patient, or one per patient of the batch, in
+        # ``patient_ids`` order (domain randomisation draws one per training patient).
+        self.param_scale: dict[str, float | np.ndarray] = {}
+        for key, value in (param_scale or {}).items():
+            factor = np.array(value, dtype=float)
+            if factor.ndim not in (0, 1) or (
+                factor.ndim == 1 and factor.shape != (self.n_patients,)
+            ):
+                raise ValueError(
+                    f"param_scale.{key} must be one number or one per patient "
+                    f"({self.n_patients}), got shape {factor.shape}"
+                )
+            if not np.all(np.isfinite(factor) & (factor > 0)):
+                bad = factor if factor.ndim == 0 else factor[~(np.isfinite(factor) & (factor > 0))]
+                raise ValueError(f"param_scale.{key} must be positive and finite, got {bad}")
+            drawn = self.params[key]
+            if factor.ndim == 0:
+                self.param_scale[key] = float(factor)
+                self.params[key] = drawn * float(factor)
+            else:
+                self.param_scale[key] = factor
+                self.params[key] = drawn * factor.reshape((-1,) + (1,) * (drawn.ndim - 1))
         self.side_effect_threshold_ma: np.ndarray = self.params.get(
             "side_effect_threshold_ma", np.full(self.n_patients, np.inf)
         )

@@ -11,10 +11,11 @@ Per period and patient, with ``s`` the clean LFP samples, ``r`` the patient's re
     a_cont = artifact_gain * r * I * sin(2 pi f_stim t)      stimulation artifact (aliased)
     a_trans = e * artifact_size * r * (1 + I) * exp(-t'/tau)  transient, e ~ Bernoulli(artifact_rate)
 
-and with probability ``dropout`` the whole period is lost (NaN). Transients (movement, a
-lead touching, amplifier recovery after a change of amplitude) are what a Kalman filter's
-innovation gate must reject; their size grows with amplitude like real stimulation
-artifacts.
+with ``snr_db`` plus the patient's ``snr_offset_db`` where one is set (a randomised
+training cohort), and with probability ``dropout`` the whole period is lost (NaN).
+Transients (movement, a lead touching, amplifier recovery after a change of amplitude) are
+what a Kalman filter's innovation gate must reject; their size grows with amplitude like
+real stimulation artifacts.
 """
 
 from __future__ import annotations
@@ -46,6 +47,10 @@ class Sensor:
     """Amplifier range, in reference RMS (samples are clipped to +-saturation * r)."""
     stim_frequency_hz: float = 130.0
     """Stimulation frequency, for the continuous artifact."""
+    snr_offset_db: tuple[float, ...] = ()
+    """Per-patient offsets (dB) added to ``snr_db``, one per patient of the batch in
+    ``patient_ids`` order (empty: every patient at ``snr_db``). Domain randomisation of a
+    training cohort sets it; the noise is then ``r * 10^(-(snr_db + offset)/20)``."""
 
     def __post_init__(self) -> None:
         for name in ("dropout", "artifact_rate"):
@@ -58,6 +63,21 @@ class Sensor:
                 raise ValueError(f"sensor.{name} must be finite and >= 0, got {v}")
         if not np.isfinite(self.snr_db):
             raise ValueError(f"sensor.snr_db must be finite, got {self.snr_db}")
+        offsets = np.array(self.snr_offset_db, dtype=float).reshape(-1)
+        if not np.all(np.isfinite(offsets)):
+            raise ValueError(f"sensor.snr_offset_db must be finite, got {offsets.tolist()}")
+        object.__setattr__(self, "snr_offset_db", tuple(float(x) for x in offsets))
+
+    def patient_snr_db(self, n_patients: int) -> np.ndarray:
+        """(n_patients,): each patient's SNR in dB, ``snr_db`` plus its offset."""
+        if not self.snr_offset_db:
+            return np.full(n_patients, float(self.snr_db))
+        if len(self.snr_offset_db) != n_patients:
+            raise ValueError(
+                f"sensor.snr_offset_db has {len(self.snr_offset_db)} values, one per patient "
+                f"expected ({n_patients})"
+            )
+        return float(self.snr_db) + np.asarray(self.snr_offset_db)
 
     def measure(
         self,
@@ -76,7 +96,11 @@ class Sensor:
         r = np.asarray(ref_rms, dtype=float)[:, None]
         total = np.sum(amplitude_ma, axis=1)[:, None]
         t = t_end_s - (spp - 1 - np.arange(spp)) / rate_hz
-        y = clean + noise.normal("sensor_noise", (spp,)) * (r * 10.0 ** (-self.snr_db / 20.0))
+        if self.snr_offset_db:
+            noise_rms = 10.0 ** (-self.patient_snr_db(n) / 20.0)[:, None]
+        else:
+            noise_rms = 10.0 ** (-self.snr_db / 20.0)  # (the same number, bit for bit)
+        y = clean + noise.normal("sensor_noise", (spp,)) * (r * noise_rms)
         if self.artifact_gain > 0:
             y = y + self.artifact_gain * r * total * np.sin(2 * np.pi * self.stim_frequency_hz * t)
         u = noise.uniform("sensor_events", (3,))
