@@ -114,14 +114,19 @@ def plot_curves(name: str, per_seed: dict[int, list[dict[str, Any]]], path: Path
     path.write_bytes(plots.png_bytes(fig))
 
 
-def run_scenario(name: str, seeds: list[int], settings: list[str], workers: int | None) -> dict:
+def run_scenario(
+    name: str, seeds: list[int], settings: list[str], workers: int | None, tag: str = ""
+) -> dict:
+    """``tag``: a variant's suffix (``--tag _window_fraction``): its runs go to
+    ``runs/<scenario>_seeds<tag>/`` and its results to ``<scenario>_seeds<tag>.json``, so a
+    variant measured beside the defaults neither overwrites nor resumes their runs."""
     from neuromod.scenario import find_scenario, load_scenario
     from neuromod.sweep import sweep
     from neuromod.sweep.report import _paired_of, _stats_of
 
     src = find_scenario(name)
     s = load_scenario(src)
-    out = RESULTS / "runs" / f"{s.name}_seeds"
+    out = RESULTS / "runs" / f"{s.name}_seeds{tag}"
     t0 = time.perf_counter()
     result = sweep(
         s, seeds, [f"{p}" for p in settings], out, workers=workers, source=str(src), report=True
@@ -140,6 +145,7 @@ def run_scenario(name: str, seeds: list[int], settings: list[str], workers: int 
         "scenario": s.name,
         "source": str(src.relative_to(ROOT)) if src.is_relative_to(ROOT) else str(src),
         "settings": settings,
+        "tag": tag,
         "machine": machine(),
         "date": today(),
         "commit": commit(),
@@ -149,13 +155,15 @@ def run_scenario(name: str, seeds: list[int], settings: list[str], workers: int 
         "paired": paired,
         "seeds": summaries,
     }
-    (RESULTS / f"{s.name}_seeds.json").write_text(json.dumps(doc, indent=1) + "\n")
-    (RESULTS / f"{s.name}_seeds_curves.json").write_text(
+    (RESULTS / f"{s.name}_seeds{tag}.json").write_text(json.dumps(doc, indent=1) + "\n")
+    (RESULTS / f"{s.name}_seeds{tag}_curves.json").write_text(
         json.dumps({"scenario": s.name, "seeds": per_seed}, indent=1) + "\n"
     )
     if any(per_seed.values()):
         plot_curves(
-            s.name, {k: v for k, v in per_seed.items() if v}, FIGURES / f"{s.name}_seeds_curves.png"
+            s.name,
+            {k: v for k, v in per_seed.items() if v},
+            FIGURES / f"{s.name}_seeds{tag}_curves.png",
         )
     return {
         "seeds": [x["seed"] for x in summaries],
@@ -250,6 +258,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="0-4")
     ap.add_argument("--set", dest="settings", action="append", default=[])
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--tag", default="", help="a variant's suffix for its runs and results")
     ap.add_argument(
         "--table", action="store_true", help="print the committed results as Markdown, run nothing"
     )
@@ -270,7 +279,9 @@ def main() -> None:
         return
     out = {"machine": machine(), "date": today()}
     for name in args.scenarios:
-        out[name] = run_scenario(name, parse_seeds(args.seeds), args.settings, args.workers)
+        out[name] = run_scenario(
+            name, parse_seeds(args.seeds), args.settings, args.workers, args.tag
+        )
         print(name, out[name], flush=True)
     print(json.dumps(out))
 

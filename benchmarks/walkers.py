@@ -483,6 +483,14 @@ def training_wall_s(run_dir: Path) -> float:
     return float(sum(per_epoch.values()))
 
 
+class _Paused(Exception):
+    """A campaign's run stopped at a checkpoint on its time budget (it resumes from there)."""
+
+    def __init__(self, update: int, env_steps: int) -> None:
+        super().__init__(update, env_steps)
+        self.update, self.env_steps = update, env_steps
+
+
 def table_run(
     env_id: str,
     algo: str,
@@ -493,9 +501,15 @@ def table_run(
     price: str = "ours",
     price_policy: str = "behaviour",
     code_commit: str | None = None,
-) -> dict:
+    runs_dir: Path | None = None,
+    stop_after_s: float | None = None,
+) -> dict | None:
     """One table run; ``code_commit``: the commit the process started from (its code is what
-    ran, whatever the tree holds by the time the run ends)."""
+    ran, whatever the tree holds by the time the run ends). ``runs_dir``: where the run's
+    checkpoint folder goes (default ``out/runs``, ignored by git; a campaign's folder is
+    committed, so the next session resumes it). ``stop_after_s``: stop at the first
+    checkpoint after this many seconds of this process and return None (the run resumes
+    from it)."""
     from neuromod.learn import train
 
     short = env_id.split("/")[-1]
@@ -520,9 +534,22 @@ def table_run(
     if steps != 1_000_000:  # the table's 10^6 runs keep their plain names
         tag += f"_{steps / 1e6:g}M"
     name = f"walkers_{short}_{algo}{tag}_seed{seed}"
-    run_dir = out / "runs" / name
+    run_dir = (out / "runs" if runs_dir is None else runs_dir) / name
     t0 = time.perf_counter()
-    res = train(cfg, env_id, out_dir=run_dir, resume=True)
+    progress = None
+    if stop_after_s is not None:
+        every = max(1, cfg.checkpoint_every)
+
+        def progress(m: dict[str, Any]) -> None:
+            done = int(m["update"]) + 1
+            if done % every == 0 and time.perf_counter() - t0 > stop_after_s:
+                raise _Paused(done, int(m["env_steps"]))
+
+    try:
+        res = train(cfg, env_id, out_dir=run_dir, resume=True, progress=progress)
+    except _Paused as p:
+        print(json.dumps({"paused": name, "update": p.update, "env_steps": p.env_steps}))
+        return None
     final = evaluate(res.controller, env_id, 10, 1_000_000 + seed)
     t_eval = time.perf_counter()
     stochastic = None
@@ -568,6 +595,19 @@ def main() -> None:
         choices=["behaviour", "deterministic"],
         help="TD3-Lag: price the exploring episodes or one noise-free episode per epoch",
     )
+    ap.add_argument(
+        "--campaign",
+        type=Path,
+        default=None,
+        help="table mode: the runs' checkpoint folders go here (committed, so a later "
+        "session resumes them) instead of benchmarks/results/runs/",
+    )
+    ap.add_argument(
+        "--stop-after-s",
+        type=float,
+        default=None,
+        help="table mode: stop at the first checkpoint after this many seconds (resumable)",
+    )
     ap.add_argument("--warmup", type=int, default=5000, help="quick mode: random-action steps")
     ap.add_argument("--measure", type=int, default=6000, help="quick mode: steps timed")
     ap.add_argument(
@@ -610,6 +650,7 @@ def main() -> None:
 
     RESULTS.mkdir(parents=True, exist_ok=True)
     started_at = commit()
+    t_start = time.perf_counter()
     runs = []
     for env_id in args.envs:
         for algo in args.algos:
@@ -624,7 +665,14 @@ def main() -> None:
                     price=args.price,
                     price_policy=args.price_policy,
                     code_commit=started_at,
+                    runs_dir=args.campaign,
+                    stop_after_s=None
+                    if args.stop_after_s is None
+                    else args.stop_after_s - (time.perf_counter() - t_start),
                 )
+                if entry is None:  # paused on the time budget: the rest waits too
+                    print(json.dumps({"runs": runs, "paused": True, "machine": machine()}))
+                    return
                 print(json.dumps({k: v for k, v in entry.items() if k not in ("curve", "config")}))
                 runs.append({k: entry[k] for k in ("env_id", "algo", "seed", "final_eval")})
     print(json.dumps({"runs": runs, "machine": machine(), "date": today()}))

@@ -37,6 +37,13 @@ import numpy as np
 import patient_models
 from neuromod.detection import DetectorConfig, SeizureDetector
 from neuromod.estimation import Estimate, Estimator, fit_oscillator, identify_arx
+from neuromod.memory import (
+    MEMORY_DETECT_TAU_S,
+    MEMORY_DOSE_TAU_S,
+    MEMORY_SINCE_CAP_PERIODS,
+    memory_rate,
+    since_entry,
+)
 from safety import StimulationLimits
 
 COST_NAMES = ("energy", "side_effect", "over_suppression")
@@ -83,6 +90,9 @@ class PatientLoop:
     """The on-threshold of the ``stimulation`` cost channel (None: no such channel)."""
     cost_names: tuple[str, ...] = COST_NAMES
     """The cost channels, in ``cost``'s column order."""
+    memory = False
+    """Whether the observation ends with the device's memory of its own delivery
+    (:attr:`memory_obs_dim`, :mod:`neuromod.memory`)."""
     program = None
     """Each patient's :class:`~neuromod.programming.Program` (None: cohort programming, one
     setting for all). Set by :meth:`set_program`; the observation then ends with each
@@ -104,8 +114,10 @@ class PatientLoop:
         model_overrides: dict | None = None,
         detector: DetectorConfig | dict | None = None,
         stimulation_on_ma: float | None = None,
+        memory: bool = False,
     ) -> None:
         ids = list(range(n_patients)) if patient_ids is None else list(patient_ids)
+        self.memory = bool(memory)
         if stimulation_on_ma is not None and not (
             math.isfinite(float(stimulation_on_ma)) and float(stimulation_on_ma) >= 0
         ):
@@ -152,6 +164,8 @@ class PatientLoop:
         self._calibrate(calibration_s)
         self.applied = np.zeros((self.n, self.limits.n_channels))
         self._was_on = np.zeros(self.n, dtype=bool)  # stimulation on last period (the channel)
+        self._top_sum = max(float(np.sum(self.limits.upper_ma)), 1e-9)
+        self._memory_reset()
         self.estimate: Estimate | None = None
         self.measured: np.ndarray | None = None
         """(n,): the measured biomarker of the last period (NaN: dropout), the device's input
@@ -233,7 +247,61 @@ class PatientLoop:
     # ---- the loop ----------------------------------------------------------------------
     @property
     def obs_dim(self) -> int:
-        return 6 + self.limits.n_channels + self.detector_obs_dim + self.program_obs_dim
+        return (
+            6
+            + self.limits.n_channels
+            + self.detector_obs_dim
+            + self.program_obs_dim
+            + self.memory_obs_dim
+        )
+
+    @property
+    def memory_obs_dim(self) -> int:
+        """Observation entries the device's memory of its own delivery adds (``memory``):
+        the dose over two horizons and the time since stimulation was last on, and with a
+        detector its detection rate and the time since its last onset."""
+        if not self.memory:
+            return 0
+        return len(MEMORY_DOSE_TAU_S) + 1 + (0 if self.detector is None else 2)
+
+    # ---- memory of the device's own delivery (device-side quantities only) --------------
+    def _memory_reset(self) -> None:
+        n = self.n
+        self._dose = np.zeros((n, len(MEMORY_DOSE_TAU_S)))
+        self._since_on = np.full(n, MEMORY_SINCE_CAP_PERIODS)
+        self._det_rate = np.zeros(n)
+        self._since_onset = np.full(n, MEMORY_SINCE_CAP_PERIODS)
+        self._was_detected = np.zeros(n, dtype=bool)
+        self._memory_obs = np.zeros((n, self.memory_obs_dim if self.memory else 0))
+
+    def _memory_step(self, u: np.ndarray) -> None:
+        """One period of the memory after command ``u`` was applied (and, with a detector,
+        after the detector ran on this period): exponential averages
+        ``m <- m + a (x - m)``, ``a = 1 - exp(-dt / tau)``, of the applied total over the
+        window's top total, and of the detection flag; period counters since stimulation was
+        last on and since the last detection onset, saturating at ``MEMORY_SINCE_CAP_S``."""
+        if not self.memory:
+            return
+        x = np.sum(u, axis=1) / self._top_sum
+        for k, tau in enumerate(MEMORY_DOSE_TAU_S):
+            a = memory_rate(self.dt_s, tau)
+            self._dose[:, k] = self._dose[:, k] + a * (x - self._dose[:, k])
+        on = np.sum(u, axis=1) > 0
+        self._since_on = np.where(
+            on, 0.0, np.minimum(self._since_on + 1.0, MEMORY_SINCE_CAP_PERIODS)
+        )
+        cols = [self._dose, since_entry(self._since_on, self.dt_s)[:, None]]
+        if self.detector is not None:
+            det = np.asarray(self.detection.detected, dtype=bool)
+            a = memory_rate(self.dt_s, MEMORY_DETECT_TAU_S)
+            self._det_rate = self._det_rate + a * (det.astype(float) - self._det_rate)
+            onset = det & ~self._was_detected
+            self._was_detected = det.copy()
+            self._since_onset = np.where(
+                onset, 0.0, np.minimum(self._since_onset + 1.0, MEMORY_SINCE_CAP_PERIODS)
+            )
+            cols += [self._det_rate[:, None], since_entry(self._since_onset, self.dt_s)[:, None]]
+        self._memory_obs = np.concatenate(cols, axis=1)
 
     @property
     def program_obs_dim(self) -> int:
@@ -280,6 +348,8 @@ class PatientLoop:
         if self.detector is not None:
             self.detector.reset()
             self._detect(self.applied)
+        self._memory_reset()
+        self._memory_step(self.applied)
         return self.observation()
 
     def _detect(self, u: np.ndarray) -> None:
@@ -304,6 +374,7 @@ class PatientLoop:
         self.estimate = self.estimator.update(z, self.patients.lfp, u)
         if self.detector is not None:
             self._detect(u)
+        self._memory_step(u)
         truth = self.patients.truth
         symptom = truth.symptom if truth.symptom is not None else truth.biomarker[:, 0]
         s = symptom / self.symptom_off
@@ -349,6 +420,7 @@ class PatientLoop:
                 e.used_biomarker.astype(float)[:, None],
                 *([] if self.detector is None else [self._det_obs]),
                 *([] if self.program is None else [self._program_obs]),
+                *([self._memory_obs] if self.memory else []),
             ],
             axis=1,
         )
@@ -376,6 +448,8 @@ class PatientLoop:
             vals.extend(float(v) for v in self._det_obs[0])
         if self.program is not None:
             vals.extend(float(v) for v in self._program_obs[0])
+        if self.memory:
+            vals.extend(float(v) for v in self._memory_obs[0])
         return np.array([[_bounded(v) for v in vals]], dtype=np.float32)
 
 

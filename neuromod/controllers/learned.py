@@ -28,6 +28,8 @@ from neuromod.learn.checkpoint import load_checkpoint
 from neuromod.learn.ensemble import tanh_
 from neuromod.learn.networks import Actor, Tanh
 from neuromod.learn.td3_lag import DeterministicActor
+from safety import Shield, StimulationLimits
+from safety.feasible import FEASIBLE_BOX, box_command
 
 PRECISIONS = ("float64", "float32")
 """The forward pass's arithmetic: float64 (the default; what :mod:`neuromod.device` runs) or
@@ -60,12 +62,17 @@ class LearnedController:
         self.obs_var = None if obs_var is None else np.array(obs_var, dtype=np.float64)
         self.obs_clip = float(obs_clip)
         self.action_map = _checked_action_map(action_map)
+        m = self.action_map
         self._map_lower = (
-            None if self.action_map is None else np.array(self.action_map["lower_ma"], float)
+            None if m is None or "lower_ma" not in m else np.array(m["lower_ma"], float)
+        )
+        self._box_limits = (
+            None if m is None or m["kind"] != FEASIBLE_BOX else StimulationLimits(**m["limits"])
         )
         self._device = next(actor.parameters()).device
         self._on_cpu = self._device.type == "cpu"
         self._std = None if obs_var is None else np.sqrt(self.obs_var + 1e-8)
+        self._box: tuple[Shield, np.ndarray] | None = None  # feasible_box: shield, previous
         if isinstance(actor, DeterministicActor):
             self._layers, self._squash = _layers(actor.net), "tanh"
         else:
@@ -114,7 +121,10 @@ class LearnedController:
         return int(self.actor.low.shape[0])
 
     def reset(self, n_envs: int) -> None:
-        """Nothing to reset: the policy is a function of the current observation."""
+        """A new episode. The policy is a function of the current observation; a policy
+        acting into the shield's box (``feasible_box``) also keeps the command it sent, the
+        centre of the next period's box, which starts again from the initial command."""
+        self._box = None
 
     def normalize(self, obs: np.ndarray) -> np.ndarray:
         """``(n, obs_dim)`` observations as the actor sees them: standardised by the training
@@ -152,9 +162,29 @@ class LearnedController:
         m = self.action_map
         if m is None:
             return u
+        if m["kind"] == FEASIBLE_BOX:
+            return self._box_command(u, raw)
         i, c = m["upper_index"], m["n_channels"]
         lo = self._map_lower
         return lo + u * (raw[:, i : i + c] - lo)
+
+    def _box_command(self, f: np.ndarray, raw: np.ndarray) -> np.ndarray:
+        """``feasible_box``: the action mapped into the box the stimulator's shield allows
+        after this controller's previous command (:func:`safety.feasible.box_command`), the
+        shield rebuilt from the limits and each patient's programmed top as observed (exact:
+        programmed tops are float32 numbers)."""
+        m = self.action_map
+        n = len(raw)
+        if self._box is None or self._box[1].shape[0] != n:
+            i, c = m["upper_index"], m["n_channels"]
+            tops = None if i is None else raw[:, i : i + c].copy()
+            shield = Shield(self._box_limits, m["dt_s"], window_upper_ma=tops)
+            self._box = (shield, np.tile(np.asarray(m["initial_ma"], float), (n, 1)))
+        shield, prev = self._box
+        lo, hi = shield.bounds(prev)
+        u = box_command(f, prev, lo, hi, shield.limits.total_ma)
+        self._box = (shield, u.copy())
+        return u
 
     def _act64(self, obs: np.ndarray) -> np.ndarray:
         """The forward pass in float64 on the weights widened exactly (on the CPU)."""
@@ -168,8 +198,21 @@ def _checked_action_map(m: dict | None) -> dict | None:
     """A checkpoint's ``action_map`` (None: actions in mA), checked."""
     if m is None:
         return None
+    if m.get("kind") == FEASIBLE_BOX:
+        c = int(m["n_channels"])
+        i = m.get("upper_index")
+        return {
+            "kind": FEASIBLE_BOX,
+            "n_channels": c,
+            "limits": dict(m["limits"]),
+            "dt_s": float(m["dt_s"]),
+            "initial_ma": [float(x) for x in m["initial_ma"]],
+            "upper_index": None if i is None else int(i),
+        }
     if m.get("kind") != "window_fraction":
-        raise ValueError(f"unknown action_map kind {m.get('kind')!r} (allowed: window_fraction)")
+        raise ValueError(
+            f"unknown action_map kind {m.get('kind')!r} (allowed: window_fraction, feasible_box)"
+        )
     return {
         "kind": "window_fraction",
         "upper_index": int(m["upper_index"]),

@@ -134,11 +134,16 @@ def export_policy(controller: LearnedController, out_dir: str | Path, *, source:
 
 
 CONTROLLER_FORMAT = "neuromod-device-controller"
-CONTROLLER_FORMAT_VERSION = 1
+CONTROLLER_FORMAT_VERSION = 2
 """A whole controller's export (:mod:`neuromod.device.controller`), whose ``policy.npz`` is
-the same file as a policy export's."""
+the same file as a policy export's. Version 2 adds what a version-1 runtime cannot run: a
+policy acting into the shield's box (``action_map`` kind ``feasible_box``) and the
+observation's memory of the device's own delivery; an export needing neither is written as
+version 1, which every runtime reads."""
 FORMATS = {FORMAT: FORMAT_VERSION, CONTROLLER_FORMAT: CONTROLLER_FORMAT_VERSION}
-"""The manifests this runtime reads, each with the one version it reads."""
+"""The manifests this runtime reads, each with the newest version it reads."""
+READS = {FORMAT: (FORMAT_VERSION,), CONTROLLER_FORMAT: (1, CONTROLLER_FORMAT_VERSION)}
+"""Every version of each manifest this runtime reads."""
 
 
 def read_manifest(art_dir: str | Path, formats: tuple[str, ...] = tuple(FORMATS)) -> dict[str, Any]:
@@ -154,10 +159,10 @@ def read_manifest(art_dir: str | Path, formats: tuple[str, ...] = tuple(FORMATS)
     fmt = manifest.get("format") if isinstance(manifest, dict) else None
     if fmt not in formats:
         raise ValueError(f"{path}: not a {' or '.join(formats)} manifest")
-    if manifest.get("format_version") != FORMATS[fmt]:
+    if manifest.get("format_version") not in READS[fmt]:
         raise ValueError(
             f"{path}: format version {manifest.get('format_version')!r} is unknown "
-            f"(this runtime reads version {FORMATS[fmt]})"
+            f"(this runtime reads version {' or '.join(str(v) for v in READS[fmt])})"
         )
     return manifest
 

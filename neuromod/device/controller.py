@@ -48,6 +48,14 @@ from neuromod.device.artifact import (
     read_manifest,
 )
 from neuromod.device.runtime import DeviceController
+from neuromod.memory import (
+    MEMORY_DETECT_TAU_S,
+    MEMORY_DETECTOR_NAMES,
+    MEMORY_DOSE_TAU_S,
+    MEMORY_NAMES,
+    MEMORY_SINCE_CAP_S,
+)
+from safety.feasible import FEASIBLE_BOX
 
 if TYPE_CHECKING:
     from neuromod.loop import PatientLoop
@@ -63,7 +71,10 @@ class ExportError(ValueError):
 
 
 def observation_names(
-    n_channels: int, features: tuple[str, ...] | None, programmed: bool = False
+    n_channels: int,
+    features: tuple[str, ...] | None,
+    programmed: bool = False,
+    memory: bool = False,
 ) -> list[str]:
     names = [*OBSERVATION_BASE, *(f"applied_{c}" for c in range(n_channels)), "biomarker_used"]
     if features is not None:
@@ -71,6 +82,8 @@ def observation_names(
     if programmed:
         names += [f"program_lower_ma_{c}" for c in range(n_channels)]
         names += [f"program_upper_ma_{c}" for c in range(n_channels)]
+    if memory:
+        names += list(MEMORY_NAMES) + ([] if features is None else list(MEMORY_DETECTOR_NAMES))
     return names
 
 
@@ -192,7 +205,7 @@ def write_controller(
             "initial_ma": [float(v) for v in np.asarray(initial_ma, float)],
         },
         "observation": observation_names(
-            loop.limits.n_channels, features, loop.program is not None
+            loop.limits.n_channels, features, loop.program is not None, loop.memory
         ),
         "obs_dim": obs_dim,
         "policy": {
@@ -217,17 +230,28 @@ def write_controller(
         },
         "arrays": {POLICY_FILE: _meta(pol), CONTROLLER_FILE: _meta(ctl)},
     }
+    amap = getattr(controller, "action_map", None)
+    if amap is not None and amap.get("kind") == FEASIBLE_BOX:
+        manifest["action_map"] = {"kind": FEASIBLE_BOX, "n_channels": int(amap["n_channels"])}
     if loop.program is not None:
-        if getattr(controller, "action_map", None) is None:
+        if amap is None:
             raise ExportError(
                 "the patients are programmed but the policy acts in mA; train it on the "
                 "programmed cohort (its actions are fractions of each window)"
             )
-        manifest["action_map"] = dict(controller.action_map)
+        manifest.setdefault("action_map", dict(amap))
         manifest["programming"] = {
             "patients": [loop.program.record(i) for i in range(loop.program.n)],
             "config": dict(loop.program.config),
         }
+    if loop.memory:
+        manifest["memory"] = {
+            "dose_tau_s": list(MEMORY_DOSE_TAU_S),
+            "detect_tau_s": MEMORY_DETECT_TAU_S,
+            "since_cap_s": MEMORY_SINCE_CAP_S,
+        }
+    if manifest.get("action_map", {}).get("kind") != FEASIBLE_BOX and not loop.memory:
+        manifest["format_version"] = 1  # nothing a version-1 runtime cannot run
     manifest["settings_sha256"] = settings_sha256(manifest)
     write_manifest(out, manifest)
     return out
@@ -239,7 +263,7 @@ SETTINGS_KEYS = (
 )  # fmt: skip
 """The manifest's entries the runtime reads: ``settings_sha256`` covers them, so an edited
 limit or shield setting is refused at load like a damaged file."""
-PROGRAM_KEYS = ("action_map",)
+PROGRAM_KEYS = ("action_map", "memory")
 """Entries a programmed export adds, covered too where present (exports of cohorts
 without programs, and those written before programs existed, have none)."""
 
@@ -274,6 +298,22 @@ def read_controller_manifest(art_dir: str | Path) -> dict[str, Any]:
     return manifest
 
 
+def _memory_settings(manifest: dict[str, Any]) -> bool:
+    """Whether the export's observation carries the memory, checked against the formulas
+    this runtime computes (an export made with other horizons is refused in one line)."""
+    m = manifest.get("memory")
+    if m is None:
+        return False
+    ours = {
+        "dose_tau_s": list(MEMORY_DOSE_TAU_S),
+        "detect_tau_s": MEMORY_DETECT_TAU_S,
+        "since_cap_s": MEMORY_SINCE_CAP_S,
+    }
+    if m != ours:
+        raise ValueError(f"memory settings {m} differ from this runtime's {ours}")
+    return True
+
+
 def load_controller(art_dir: str | Path, patient: int | None = None) -> DeviceController:
     """Patient ``patient``'s (an id of ``patient_ids``; default the first) controller from an
     export directory, after checking the manifest and both files' sha256."""
@@ -305,6 +345,7 @@ def load_controller(art_dir: str | Path, patient: int | None = None) -> DeviceCo
         shield_method=sh["method"],
         shield_fallback=sh["fallback"],
         action_map=manifest.get("action_map"),
+        memory=_memory_settings(manifest),
     )
     ctrl.patient_id = pid
     ctrl.manifest = manifest

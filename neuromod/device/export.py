@@ -37,12 +37,14 @@ EQUALITY_TOL_MA = 1e-9
 
 def _shield_wrapper(env: Any) -> Any:
     """The env's shield wrapper (the layer with ``shield`` and ``_initial``)."""
-    e = env
-    while e is not None:
-        if hasattr(e, "shield") and hasattr(e, "_initial"):
-            return e
-        e = getattr(e, "env", None)
-    raise ExportError("the env has no shield wrapper to take the limits' settings from")
+    from neuromod.envs.neuromod_env import _shield_wrapper as find
+
+    try:
+        return find(env)
+    except ValueError:
+        raise ExportError(
+            "the env has no shield wrapper to take the limits' settings from"
+        ) from None
 
 
 def check_target(out: Path, overwrite: bool) -> None:

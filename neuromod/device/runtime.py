@@ -50,8 +50,19 @@ import numpy as np
 
 from neuromod.device.kalman import filter2, filter2_oscillator, is_oscillator
 from neuromod.device.policy import NumpyPolicy
+from neuromod.memory import (
+    MEMORY_DETECT_TAU_S,
+    MEMORY_DOSE_TAU_S,
+    MEMORY_SINCE_CAP_PERIODS,
+    MEMORY_SINCE_CAP_S,
+    memory_rate,
+)
+from safety.feasible import FEASIBLE_BOX, box_command
 from safety.limits import StimulationLimits
 from safety.shield import Shield
+
+WINDOW_FRACTION = "window_fraction"
+"""The action map of a policy acting on fractions of the programmed window."""
 
 OBS_BOUND = 100.0
 """Observations are clipped to +-OBS_BOUND (:data:`neuromod.loop.OBS_BOUND`)."""
@@ -212,6 +223,7 @@ class DeviceController:
         shield_method: str = "closed_form",
         shield_fallback: str = "hold",
         action_map: dict[str, Any] | None = None,
+        memory: bool = False,
     ) -> None:
         self.params = params
         self.policy = policy
@@ -234,12 +246,24 @@ class DeviceController:
             fallback=shield_fallback,
             window_upper_ma=top,
         )
-        if (action_map is not None) != (self.program is not None):
+        kind = None if action_map is None else action_map.get("kind")
+        if kind not in (None, WINDOW_FRACTION, FEASIBLE_BOX):
             raise ValueError(
-                "a programmed patient needs a policy acting on fractions of the window "
-                "(manifest action_map), and such a policy a programmed patient"
+                f"action_map kind {kind!r} is unknown (allowed: {WINDOW_FRACTION}, {FEASIBLE_BOX})"
             )
-        self._map_lower = None if action_map is None else [float(v) for v in action_map["lower_ma"]]
+        if self.program is not None and kind is None:
+            raise ValueError(
+                "a programmed patient needs a policy acting on fractions of the window or "
+                "into the shield's box (manifest action_map)"
+            )
+        if self.program is None and kind == WINDOW_FRACTION:
+            raise ValueError(
+                "a policy acting on fractions of the window needs a programmed patient"
+            )
+        self._box = kind == FEASIBLE_BOX
+        self._map_lower = (
+            [float(v) for v in action_map["lower_ma"]] if kind == WINDOW_FRACTION else None
+        )
         self.initial_ma = [float(v) for v in np.asarray(initial_ma, float).reshape(c)]
         self._lower = [float(v) for v in np.broadcast_to(limits.lower_ma, (c,))]
         self._upper_ma = [float(v) for v in np.broadcast_to(limits.upper_ma, (c,))]
@@ -269,7 +293,14 @@ class DeviceController:
         self.rhythm_off = float(params["rhythm_off"])
         self.detector = _Detector(params) if "det_sos" in params else None
         self._program_at = 6 + c + (0 if self.detector is None else 2 + len(self.detector.features))
-        self.obs_dim = self._program_at + (0 if self.program is None else 2 * c)
+        # The memory of its own delivery (neuromod.memory), after the programmed window.
+        self.memory = bool(memory)
+        self._memory_at = self._program_at + (0 if self.program is None else 2 * c)
+        n_mem = len(MEMORY_DOSE_TAU_S) + 1 + (0 if self.detector is None else 2)
+        self._dose_rates = [memory_rate(self.dt_s, tau) for tau in MEMORY_DOSE_TAU_S]
+        self._det_rate_a = memory_rate(self.dt_s, MEMORY_DETECT_TAU_S)
+        self._top_sum = max(float(np.sum(limits.upper_ma)), 1e-9)
+        self.obs_dim = self._memory_at + (n_mem if self.memory else 0)
         if policy.obs_dim != self.obs_dim:
             raise ValueError(
                 f"the policy takes {policy.obs_dim} observations, the controller makes "
@@ -305,6 +336,11 @@ class DeviceController:
         self.phase = 0.0
         if self.detector is not None:
             self.detector.reset()
+        self._dose = [0.0] * len(MEMORY_DOSE_TAU_S)
+        self._since_on = MEMORY_SINCE_CAP_PERIODS
+        self._det_rate = 0.0
+        self._since_onset = MEMORY_SINCE_CAP_PERIODS
+        self._was_detected = False
 
     def reset(self, z: float, lfp: Any) -> np.ndarray:
         """Start an episode with its first period's measurements; the first command."""
@@ -326,6 +362,31 @@ class DeviceController:
             lo, hi = self._lower, self._upper_ma
             self._applied = [min(max(0.0 if v != v else v, lo[j]), hi[j]) for j, v in enumerate(u)]
         return self._period(z, lfp)
+
+    def _remember(self, u_tot: float, det: list | None) -> None:
+        """One period of the memory (as :meth:`neuromod.loop.PatientLoop._memory_step`, in
+        Python floats: the same operations in the same order) and its observation entries."""
+        x = u_tot / self._top_sum
+        dose = self._dose
+        for k, a in enumerate(self._dose_rates):
+            dose[k] = dose[k] + a * (x - dose[k])
+        cap = MEMORY_SINCE_CAP_PERIODS
+        self._since_on = 0.0 if u_tot > 0 else min(self._since_on + 1.0, cap)
+        o, at = self._obs32[0], self._memory_at
+        for k, v in enumerate(dose):
+            o[at + k] = _bounded(v)
+        at += len(dose)
+        o[at] = _bounded(_since(self._since_on, self.dt_s))
+        if det is not None:
+            detected = det[0] != 0.0
+            self._det_rate = self._det_rate + self._det_rate_a * (
+                (1.0 if detected else 0.0) - self._det_rate
+            )
+            onset = detected and not self._was_detected
+            self._was_detected = detected
+            self._since_onset = 0.0 if onset else min(self._since_onset + 1.0, cap)
+            o[at + 1] = _bounded(self._det_rate)
+            o[at + 2] = _bounded(_since(self._since_onset, self.dt_s))
 
     @property
     def observation(self) -> np.ndarray:
@@ -401,6 +462,8 @@ class DeviceController:
             for j in range(c):
                 o[at + j] = _bounded(self.program[0][j])
                 o[at + c + j] = _bounded(self.program[1][j])
+        if self.memory:
+            self._remember(u_tot, det)
         # 4. Act (float32 observation, widened exactly).
         np.copyto(self._obs64, self._obs32)
         self.policy.act_row(self._obs64_row, self._proposal_row)
@@ -410,6 +473,12 @@ class DeviceController:
             obs64 = self._obs64_row
             for j in range(c):
                 row[j] = lo[j] + row[j] * (obs64[top_at + j] - lo[j])
+        elif self._box:
+            # Into the box the shield allows from the previous command (0 holds).
+            prev = np.array([self._prev], dtype=float)
+            lo, hi = self.shield.bounds(prev)
+            box = box_command(self._proposal, prev, lo, hi, self.shield.limits.total_ma)
+            self._proposal_row[:] = box[0]
         # 5. Shield, from the previous command.
         u, self.fallback, self.override = self.shield.project_values(
             self._proposal_row.tolist(), self._prev
@@ -420,6 +489,11 @@ class DeviceController:
         self._prev = u
         self._applied = u
         return cmd
+
+
+def _since(periods: float, dt_s: float) -> float:
+    """:func:`neuromod.memory.since_entry` for one counter, in Python floats."""
+    return min(periods * dt_s / MEMORY_SINCE_CAP_S, 1.0)
 
 
 def _gate(v: Any) -> float | None:

@@ -16,8 +16,10 @@ per channel (relative to the window top), and whether this period's measurement 
 (0 on a dropout or a gated artifact); with a seizure detector its flag and features; with
 per-patient programming (``programming={"mode": "per_patient", ...}``,
 :mod:`neuromod.programming`) each patient's programmed window (lower and upper limit per
-channel, mA), and the shield then enforces that patient's upper limit. Nothing from the
-ground truth.
+channel, mA), and the shield then enforces that patient's upper limit; with ``memory=True``
+the device's memory of its own delivery (:attr:`neuromod.loop.PatientLoop.memory_obs_dim`:
+the dose over 10 s and 60 s, the time since stimulation was last on, and with a detector its
+detection rate and the time since its last onset). Nothing from the ground truth.
 
 Reward and costs: see :mod:`neuromod.loop`; costs in ``info["cost"]``, names in
 ``metadata["cost_names"]``. Continuing tasks end by time limit only: ``truncated``.
@@ -109,6 +111,7 @@ class NeuromodEnv(gym.Env):
         stimulation_on_ma: float | None = None,
         action_dtype: str = "float64",
         programming: dict | None = None,
+        memory: bool = False,
     ) -> None:
         self.loop = PatientLoop(
             model,
@@ -124,6 +127,7 @@ class NeuromodEnv(gym.Env):
             model_overrides=model_overrides,
             detector=detector,
             stimulation_on_ma=stimulation_on_ma,
+            memory=memory,
         )
         _program(self.loop, programming)
         # The instance's cost channels (a "stimulation" channel when stimulation_on_ma is set).
@@ -183,6 +187,7 @@ class NeuromodVectorEnv(VectorEnv):
         stimulation_on_ma: float | None = None,
         action_dtype: str = "float64",
         programming: dict | None = None,
+        memory: bool = False,
     ) -> None:
         self.loop = PatientLoop(
             model,
@@ -198,6 +203,7 @@ class NeuromodVectorEnv(VectorEnv):
             model_overrides=model_overrides,
             detector=detector,
             stimulation_on_ma=stimulation_on_ma,
+            memory=memory,
         )
         _program(self.loop, programming)
         # The instance's cost channels (a "stimulation" channel when stimulation_on_ma is set).
@@ -283,6 +289,62 @@ class WindowFractionAction(gym.vector.VectorActionWrapper):
     def actions(self, actions: Any) -> np.ndarray:
         a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
         return window_command(a, self._lower, self._top)
+
+
+def _shield_wrapper(env: Any) -> VectorShieldWrapper:
+    """The :class:`~safety.VectorShieldWrapper` inside ``env``'s chain of wrappers."""
+    e = env
+    while e is not None:
+        if isinstance(e, VectorShieldWrapper):
+            return e
+        e = getattr(e, "env", None)
+    raise ValueError("FeasibleBoxAction needs an env behind its shield (make_vec, shield=True)")
+
+
+class FeasibleBoxAction(gym.vector.VectorActionWrapper):
+    """Actions the shield never rewrites: ``[-1, 1]^C`` mapped into the box the shield
+    allows this period (:func:`safety.feasible.box_command`: 0 holds the command, +1 is the
+    box's top, -1 its floor; the ramp box around the exact previous command, each patient's
+    programmed window, the charge bounds and the total-current cap). The bounds come from the
+    env's own shield and its record of what each patient last received, never from the
+    float32 observation, so the command is inside every bound exactly and the shield passes
+    it unchanged: an intervention then means a fault. ``metadata["action_map"]`` (kind
+    ``feasible_box``) carries what a controller needs to make the same map."""
+
+    def __init__(self, env: VectorEnv) -> None:
+        super().__init__(env)
+        self._guard = _shield_wrapper(env)
+        c = self._guard.shield.n_channels
+        self.single_action_space = spaces.Box(-1.0, 1.0, shape=(c,), dtype=np.float64)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        loop = env.unwrapped.loop
+        self.metadata = {**env.metadata, "action_map": feasible_action_map(loop, self._guard)}
+
+    def actions(self, actions: Any) -> np.ndarray:
+        from safety.feasible import box_command
+
+        a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        sh = self._guard.shield
+        prev = self._guard.previous_ma
+        lo, hi = sh.bounds(prev)
+        return box_command(a, prev, lo, hi, sh.limits.total_ma)
+
+
+def feasible_action_map(loop: PatientLoop, guard: VectorShieldWrapper) -> dict[str, Any]:
+    """The ``action_map`` of :class:`FeasibleBoxAction`: the kind, the limits, the period and
+    the command before the first period (to rebuild the shield's bounds), and where the
+    observation holds each programmed upper limit (None: no programs)."""
+    from safety.feasible import FEASIBLE_BOX
+
+    c = loop.limits.n_channels
+    return {
+        "kind": FEASIBLE_BOX,
+        "n_channels": c,
+        "limits": loop.limits.as_dict(),
+        "dt_s": float(loop.dt_s),
+        "initial_ma": np.asarray(guard.previous_ma[0], dtype=float).tolist(),
+        "upper_index": None if loop.program is None else int(loop.program_obs_index + c),
+    }
 
 
 def action_map(loop: PatientLoop) -> dict[str, Any] | None:

@@ -63,6 +63,10 @@ class Rollout:
     """(M, obs_dim) float32: those final observations, normalised."""
     episodes: list[dict[str, Any]] = field(default_factory=list)
     """Episodes that ended in this rollout: ``return``, ``length``, ``cost`` (n_costs,) sums."""
+    shield_interventions: int | None = None
+    """Steps in which the env's shield changed the command (``info["shield"]["intervened"]``,
+    valid steps; None: the env reports no shield). With actions feasible by construction
+    (:class:`~neuromod.envs.neuromod_env.FeasibleBoxAction`) any is a fault."""
 
     @property
     def steps(self) -> int:
@@ -148,6 +152,12 @@ class Collector:
                 torch.from_numpy(obs_n).to(device), noise.to(device, non_blocking=True)
             )
             next_obs, reward, term, ended, valid, cost, info = self._env_step(u.cpu().numpy(), t)
+            sh = info.get("shield") if isinstance(info, dict) else None
+            if isinstance(sh, dict) and "intervened" in sh:
+                iv = np.asarray(sh["intervened"], dtype=bool).reshape(-1)
+                r.shield_interventions = (r.shield_interventions or 0) + int(
+                    np.count_nonzero(iv & valid)
+                )
 
             r.obs[t] = obs_n
             r.actions[t] = a.cpu().numpy()

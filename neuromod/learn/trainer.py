@@ -361,6 +361,9 @@ def _metrics(
         ),
         "budget": dict(budgets),
         "lambda": accountant.multipliers,
+        "shield_intervention_pct": None
+        if rollout.shield_interventions is None
+        else 100.0 * rollout.shield_interventions / max(rollout.steps, 1),
     }
 
 

@@ -49,7 +49,23 @@ def env_kwargs(s: Scenario, role: str) -> dict[str, Any]:
         kw["model_overrides"]["param_scale"] = dict(s.patients.scale)
     if s.patients.dt_s is not None:
         kw["dt_s"] = s.patients.dt_s
+    if learner_memory(s):
+        kw["memory"] = True
+    if role == "train" and s.patients.randomise is not None:
+        from neuromod.randomise import randomise_training_kwargs
+
+        randomise_training_kwargs(kw, s)  # the held-out cohort is never randomised
     return kw
+
+
+LEARNER_MEMORY_DEFAULT = False
+"""Whether the observation carries the device's memory where ``learner.memory`` is not set
+(docs/learner.md: the measurement behind it)."""
+
+
+def learner_memory(s: Scenario) -> bool:
+    """The scenario's ``learner.memory``, its default written out."""
+    return LEARNER_MEMORY_DEFAULT if s.learner.memory is None else bool(s.learner.memory)
 
 
 def stimulation_on_ma(resolved: Scenario) -> float:
@@ -86,10 +102,32 @@ def make_env(s: Scenario, role: str, num_envs: int | None = None, first_patient:
         kw["first_patient"] = int(first_patient)
     env = gym.make_vec(s.env_id, num_envs=num_envs, **kw)
     _apply_estimator(env, s)
-    if role == "train" and env.unwrapped.loop.program is not None:
-        from neuromod.envs.neuromod_env import WindowFractionAction
+    if role == "train":
+        env = learner_action_wrapper(env, s)
+    return env
 
-        env = WindowFractionAction(env)  # the learner acts on fractions of each window
+
+LEARNER_ACTION_DEFAULT = "feasible_box"
+"""What a learner's action means where ``learner.action`` is not set (docs/learner.md: the
+measurement behind it)."""
+
+
+def learner_action(s: Scenario) -> str:
+    """The scenario's ``learner.action``, its default written out."""
+    return s.learner.action or LEARNER_ACTION_DEFAULT
+
+
+def learner_action_wrapper(env: Any, s: Scenario) -> Any:
+    """The training env as the learner acts on it: into the shield's box this period
+    (``feasible_box``), on fractions of each programmed window (``window_fraction``) or in
+    mA (``ma``)."""
+    from neuromod.envs.neuromod_env import FeasibleBoxAction, WindowFractionAction
+
+    kind = learner_action(s)
+    if kind == "feasible_box":
+        return FeasibleBoxAction(env)
+    if kind == "window_fraction":
+        return WindowFractionAction(env)  # the learner acts on fractions of each window
     return env
 
 

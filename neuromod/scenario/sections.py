@@ -6,6 +6,7 @@ import math
 from typing import Annotated, Any, Literal
 
 from pydantic import (
+    AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
@@ -34,6 +35,78 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
 
+RANDOMISE_MULTIPLIER_MAX = 1e6
+"""The largest multiplier ``patients.randomise.scale`` allows (as ``patients.scale``)."""
+RANDOMISE_SNR_DB_MAX = 60.0
+"""The largest SNR offset, either way, ``patients.randomise.snr_db`` allows (dB)."""
+
+
+def _multiplier_range(v: list[float]) -> list[float]:
+    lo, hi = (v + [math.nan, math.nan])[:2]
+    if not (len(v) == 2 and all(math.isfinite(x) for x in v)) or not (
+        0.0 < lo <= hi <= RANDOMISE_MULTIPLIER_MAX
+    ):
+        raise ValueError(
+            f"{v} is not allowed (allowed: [lo, hi], finite multipliers with 0 < lo <= hi <= 1e6)"
+        )
+    return [float(lo), float(hi)]
+
+
+def _snr_offset_range(v: list[float]) -> list[float]:
+    lo, hi = (v + [math.nan, math.nan])[:2]
+    m = RANDOMISE_SNR_DB_MAX
+    if not (len(v) == 2 and all(math.isfinite(x) for x in v)) or not (-m <= lo <= hi <= m):
+        raise ValueError(
+            f"{v} is not allowed (allowed: [lo, hi], finite offsets in dB with "
+            f"{-m:g} <= lo <= hi <= {m:g})"
+        )
+    return [float(lo), float(hi)]
+
+
+class Randomise(_Strict):
+    """Domain randomisation of the training cohort (``[patients.randomise]``; the held-out
+    cohort is never randomised): each training patient draws, from its own stream, a
+    multiplier per named parameter (log-uniform in ``[lo, hi]``, on top of its drawn value
+    and of ``patients.scale``) and an offset of the sensor's SNR (uniform in ``[lo, hi]``
+    dB). ``neuromod/randomise.py`` draws them; docs/scenarios.md."""
+
+    scale: dict[str, Annotated[list[float], AfterValidator(_multiplier_range)]] = Field(
+        default_factory=dict
+    )
+    """Patient-model parameter -> ``[lo, hi]``: the multiplier's range (log-uniform)."""
+    snr_db: Annotated[list[float], AfterValidator(_snr_offset_range)] | None = None
+    """``[lo, hi]``: the range of the offset added to ``sensor.snr_db`` (uniform, dB)."""
+
+    @model_validator(mode="after")
+    def _not_empty(self) -> Randomise:
+        if not self.scale and self.snr_db is None:
+            raise ValueError(
+                "nothing to randomise (allowed: scale = { <parameter> = [lo, hi] } and/or "
+                "snr_db = [lo, hi])"
+            )
+        return self
+
+
+def _model_parameters(model: str) -> list[str] | None:
+    """The parameter names of a patient model (None: it cannot be built here; the outside
+    model check says why)."""
+    if model not in _MODEL_PARAMETERS:
+        _MODEL_PARAMETERS[model] = _build_parameters(model)
+    return _MODEL_PARAMETERS[model]
+
+
+_MODEL_PARAMETERS: dict[str, list[str] | None] = {}
+
+
+def _build_parameters(model: str) -> list[str] | None:
+    import patient_models
+
+    try:
+        return sorted(patient_models.make(model, n_patients=1, seed=0).params)
+    except Exception:  # noqa: BLE001 - an outside model's own failure is reported elsewhere
+        return None
+
+
 class Patients(_Strict):
     """Which simulated patients (or walker), how many, and how varied."""
 
@@ -55,6 +128,26 @@ class Patients(_Strict):
     for robustness checks."""
     dt_s: float | None = Field(None, gt=0.0, le=1.0)
     """Control period, s (None: the model's, 20 ms for most)."""
+    randomise: Randomise | None = None
+    """Domain randomisation of the training patients (None: off); the held-out patients
+    are never randomised (:class:`Randomise`)."""
+
+    @field_validator("randomise")
+    @classmethod
+    def _randomise(cls, v: Randomise | None, info: ValidationInfo) -> Randomise | None:
+        model = info.data.get("model")
+        if v is None or model is None:
+            return v
+        if model in WALKER_MODELS:
+            raise ValueError("does not apply to walker tasks (allowed: leave it out)")
+        known = _model_parameters(model) if v.scale else None
+        unknown = sorted(set(v.scale) - set(known)) if known is not None else []
+        if unknown:
+            raise ValueError(
+                f"unknown parameter(s) {', '.join(f'scale.{n}' for n in unknown)} of "
+                f"{model!r} (allowed: {', '.join(known)})"
+            )
+        return v
 
     @field_validator("model")
     @classmethod
@@ -207,6 +300,17 @@ class Learner(_Strict):
     """Training episode length, s (None: ``evaluation.episode_s``)."""
     config: dict[str, Any] = Field(default_factory=dict)
     """Overrides of the learner's config fields (``PPOLagConfig`` / ``A2CLagConfig``)."""
+    action: Literal["feasible_box", "window_fraction", "ma"] | None = None
+    """What the policy's action means (None: ``feasible_box``). ``feasible_box``: [-1, 1] per
+    channel mapped into the box the shield allows this period (0 holds, +1 the box's top;
+    :mod:`safety.feasible`), so the shield never rewrites it; ``window_fraction``: [0, 1] of
+    each patient's programmed window (programmed cohorts only), ramps left to the shield;
+    ``ma``: the amplitude itself, the window the action box (cohort programming only)."""
+    memory: bool | None = None
+    """Whether the observation carries the device's memory of its own delivery (the dose
+    over 10 s and 60 s, the time since stimulation was last on; with a detector its
+    detection rate over 30 s and the time since its last onset), computed on the device and
+    exported (None: the default, docs/learner.md)."""
 
 
 class Evaluation(_Strict):

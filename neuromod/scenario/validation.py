@@ -240,6 +240,22 @@ def _semantic_problems(s: Scenario, limits: Any) -> list[Problem]:
     if s.compare.checkpoint and wants_learned and not Path(s.compare.checkpoint).exists():
         out.append(Problem("compare.checkpoint", f"{s.compare.checkpoint}: no such file"))
     out += _learner_config_problems(s)
+    if s.learner.action == "window_fraction" and not s.programming.per_patient and not walker:
+        out.append(
+            Problem(
+                "learner.action",
+                "'window_fraction' needs per-patient programming (allowed: feasible_box or "
+                "ma, or programming.mode = 'per_patient')",
+            )
+        )
+    if s.learner.action == "ma" and s.programming.per_patient:
+        out.append(
+            Problem(
+                "learner.action",
+                "'ma' cannot serve patients with different programmed windows (allowed: "
+                "feasible_box or window_fraction)",
+            )
+        )
     return out
 
 
