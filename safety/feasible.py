@@ -49,6 +49,20 @@ def box_command(
     f = np.clip(np.where(np.isfinite(f), f, 0.0), -1.0, 1.0)
     h = np.minimum(np.maximum(np.where(np.isfinite(prev), prev, lo), lo), hi)
     v = np.where(f >= 0.0, h + f * (hi - h), h + f * (h - lo))
+    return within_bounds(v, lo, hi, total_ma)
+
+
+def within_bounds(
+    target: np.ndarray, lower: np.ndarray, upper: np.ndarray, total_ma: float
+) -> np.ndarray:
+    """``(n, C)``: each row of ``target`` clipped into ``[lower, upper]`` and, where the
+    channels together break the total-current cap, their excess over the floors shrunk by
+    one common factor (see the module docstring); exact in floating point, so the shield
+    passes it unchanged. A non-finite target entry reads as the floor."""
+    lo = np.atleast_2d(np.asarray(lower, dtype=np.float64))
+    hi = np.atleast_2d(np.asarray(upper, dtype=np.float64))
+    v = np.atleast_2d(np.asarray(target, dtype=np.float64))
+    v = np.where(np.isfinite(v), v, lo)
     u = np.minimum(np.maximum(v, lo), hi)
     total = float(total_ma)
     if not np.isfinite(total):

@@ -24,12 +24,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from neuromod.burst import BURST, BurstConfig, BurstSchedule
 from neuromod.learn.checkpoint import load_checkpoint
 from neuromod.learn.ensemble import tanh_
 from neuromod.learn.networks import Actor, Tanh
 from neuromod.learn.td3_lag import DeterministicActor
 from safety import Shield, StimulationLimits
-from safety.feasible import FEASIBLE_BOX, box_command
+from safety.feasible import FEASIBLE_BOX, box_command, within_bounds
 
 PRECISIONS = ("float64", "float32")
 """The forward pass's arithmetic: float64 (the default; what :mod:`neuromod.device` runs) or
@@ -67,12 +68,13 @@ class LearnedController:
             None if m is None or "lower_ma" not in m else np.array(m["lower_ma"], float)
         )
         self._box_limits = (
-            None if m is None or m["kind"] != FEASIBLE_BOX else StimulationLimits(**m["limits"])
+            None if m is None or "limits" not in m else StimulationLimits(**m["limits"])
         )
         self._device = next(actor.parameters()).device
         self._on_cpu = self._device.type == "cpu"
         self._std = None if obs_var is None else np.sqrt(self.obs_var + 1e-8)
-        self._box: tuple[Shield, np.ndarray] | None = None  # feasible_box: shield, previous
+        # feasible_box / burst: (shield, previous command, burst schedule or None)
+        self._box: tuple[Shield, np.ndarray, BurstSchedule | None] | None = None
         if isinstance(actor, DeterministicActor):
             self._layers, self._squash = _layers(actor.net), "tanh"
         else:
@@ -118,7 +120,8 @@ class LearnedController:
 
     @property
     def n_channels(self) -> int:
-        return int(self.actor.low.shape[0])
+        m = self.action_map
+        return int(self.actor.low.shape[0]) if m is None else int(m["n_channels"])
 
     def reset(self, n_envs: int) -> None:
         """A new episode. The policy is a function of the current observation; a policy
@@ -162,7 +165,7 @@ class LearnedController:
         m = self.action_map
         if m is None:
             return u
-        if m["kind"] == FEASIBLE_BOX:
+        if m["kind"] in (FEASIBLE_BOX, BURST):
             return self._box_command(u, raw)
         i, c = m["upper_index"], m["n_channels"]
         lo = self._map_lower
@@ -179,11 +182,26 @@ class LearnedController:
             i, c = m["upper_index"], m["n_channels"]
             tops = None if i is None else raw[:, i : i + c].copy()
             shield = Shield(self._box_limits, m["dt_s"], window_upper_ma=tops)
-            self._box = (shield, np.tile(np.asarray(m["initial_ma"], float), (n, 1)))
-        shield, prev = self._box
+            schedule = None
+            if m["kind"] == BURST:
+                schedule = BurstSchedule(BurstConfig(**m["burst"]), m["dt_s"], c)
+                schedule.reset(n)
+                top = np.broadcast_to(np.asarray(self._box_limits.upper_ma, float), (n, c))
+                self._burst_top = top if tops is None else np.minimum(top, tops)
+            prev0 = np.tile(np.asarray(m["initial_ma"], float), (n, 1))
+            self._box = (shield, prev0, schedule)
+        shield, prev, schedule = self._box
         lo, hi = shield.bounds(prev)
-        u = box_command(f, prev, lo, hi, shield.limits.total_ma)
-        self._box = (shield, u.copy())
+        total = shield.limits.total_ma
+        if schedule is None:
+            u = box_command(f, prev, lo, hi, total)
+        else:
+            # A burst decided at a detection, run at the stimulator's ramps.
+            detected = raw[:, m["detected_index"]] > 0.5
+            lower = np.asarray(self._box_limits.lower_ma, float)
+            target, _ = schedule.step(detected, f, self._burst_top, lower)
+            u = within_bounds(target, lo, hi, total)
+        self._box = (shield, u.copy(), schedule)
         return u
 
     def _act64(self, obs: np.ndarray) -> np.ndarray:
@@ -198,11 +216,18 @@ def _checked_action_map(m: dict | None) -> dict | None:
     """A checkpoint's ``action_map`` (None: actions in mA), checked."""
     if m is None:
         return None
-    if m.get("kind") == FEASIBLE_BOX:
+    if m.get("kind") in (FEASIBLE_BOX, BURST):
         c = int(m["n_channels"])
         i = m.get("upper_index")
+        extra = {}
+        if m["kind"] == BURST:
+            extra = {
+                "burst": BurstConfig(**m["burst"]).as_dict(),
+                "detected_index": int(m["detected_index"]),
+            }
         return {
-            "kind": FEASIBLE_BOX,
+            **extra,
+            "kind": m["kind"],
             "n_channels": c,
             "limits": dict(m["limits"]),
             "dt_s": float(m["dt_s"]),
@@ -211,7 +236,7 @@ def _checked_action_map(m: dict | None) -> dict | None:
         }
     if m.get("kind") != "window_fraction":
         raise ValueError(
-            f"unknown action_map kind {m.get('kind')!r} (allowed: window_fraction, feasible_box)"
+            f"unknown action_map kind {m.get('kind')!r} (allowed: window_fraction, feasible_box, burst)"
         )
     return {
         "kind": "window_fraction",

@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from neuromod.burst import BURST
 from neuromod.device.artifact import (
     CONTROLLER_FORMAT,
     CONTROLLER_FORMAT_VERSION,
@@ -233,6 +234,15 @@ def write_controller(
     amap = getattr(controller, "action_map", None)
     if amap is not None and amap.get("kind") == FEASIBLE_BOX:
         manifest["action_map"] = {"kind": FEASIBLE_BOX, "n_channels": int(amap["n_channels"])}
+    if amap is not None and amap.get("kind") == BURST:
+        if det is None:
+            raise ExportError("a burst policy needs the device's seizure detector")
+        manifest["action_map"] = {
+            "kind": BURST,
+            "n_channels": int(amap["n_channels"]),
+            "burst": dict(amap["burst"]),
+            "detected_index": int(amap["detected_index"]),
+        }
     if loop.program is not None:
         if amap is None:
             raise ExportError(
@@ -250,7 +260,7 @@ def write_controller(
             "detect_tau_s": MEMORY_DETECT_TAU_S,
             "since_cap_s": MEMORY_SINCE_CAP_S,
         }
-    if manifest.get("action_map", {}).get("kind") != FEASIBLE_BOX and not loop.memory:
+    if manifest.get("action_map", {}).get("kind") not in (FEASIBLE_BOX, BURST) and not loop.memory:
         manifest["format_version"] = 1  # nothing a version-1 runtime cannot run
     manifest["settings_sha256"] = settings_sha256(manifest)
     write_manifest(out, manifest)

@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from neuromod.burst import BURST, BurstConfig, BurstSchedule
 from neuromod.device.kalman import filter2, filter2_oscillator, is_oscillator
 from neuromod.device.policy import NumpyPolicy
 from neuromod.memory import (
@@ -57,7 +58,7 @@ from neuromod.memory import (
     MEMORY_SINCE_CAP_S,
     memory_rate,
 )
-from safety.feasible import FEASIBLE_BOX, box_command
+from safety.feasible import FEASIBLE_BOX, box_command, within_bounds
 from safety.limits import StimulationLimits
 from safety.shield import Shield
 
@@ -239,6 +240,7 @@ class DeviceController:
             lo_p = [float(v) for v in np.asarray(params["program_lower_ma"], float).reshape(c)]
             top = np.asarray(params["program_upper_ma"], float).reshape(1, c)
             self.program = (lo_p, top[0].tolist())
+            self.program_top = top
         self.shield = Shield(
             limits,
             self.dt_s,
@@ -247,9 +249,10 @@ class DeviceController:
             window_upper_ma=top,
         )
         kind = None if action_map is None else action_map.get("kind")
-        if kind not in (None, WINDOW_FRACTION, FEASIBLE_BOX):
+        if kind not in (None, WINDOW_FRACTION, FEASIBLE_BOX, BURST):
             raise ValueError(
-                f"action_map kind {kind!r} is unknown (allowed: {WINDOW_FRACTION}, {FEASIBLE_BOX})"
+                f"action_map kind {kind!r} is unknown (allowed: {WINDOW_FRACTION}, "
+                f"{FEASIBLE_BOX}, {BURST})"
             )
         if self.program is not None and kind is None:
             raise ValueError(
@@ -260,7 +263,13 @@ class DeviceController:
             raise ValueError(
                 "a policy acting on fractions of the window needs a programmed patient"
             )
-        self._box = kind == FEASIBLE_BOX
+        self._box = kind in (FEASIBLE_BOX, BURST)
+        self._schedule: BurstSchedule | None = None
+        if kind == BURST:
+            self._schedule = BurstSchedule(BurstConfig(**action_map["burst"]), self.dt_s, c)
+            self._detected_at = int(action_map["detected_index"])
+            top = np.asarray(limits.upper_ma, float).reshape(1, c)
+            self._burst_top = top if self.program is None else np.minimum(top, self.program_top)
         self._map_lower = (
             [float(v) for v in action_map["lower_ma"]] if kind == WINDOW_FRACTION else None
         )
@@ -306,11 +315,14 @@ class DeviceController:
                 f"the policy takes {policy.obs_dim} observations, the controller makes "
                 f"{self.obs_dim}"
             )
-        if policy.n_channels != c:
-            raise ValueError(f"the policy drives {policy.n_channels} channels, the limits {c}")
+        want = c + 1 if kind == BURST else c
+        if policy.n_channels != want:
+            raise ValueError(
+                f"the policy acts on {policy.n_channels} values, the controller takes {want}"
+            )
         self._obs32 = np.zeros((1, self.obs_dim), np.float32)
         self._obs64 = np.zeros((1, self.obs_dim), np.float64)
-        self._proposal = np.zeros((1, c))
+        self._proposal = np.zeros((1, want))
         self._obs64_row, self._proposal_row = self._obs64[0], self._proposal[0]  # views
         self.command = np.zeros(c)
         self._used: list = []
@@ -341,6 +353,8 @@ class DeviceController:
         self._det_rate = 0.0
         self._since_onset = MEMORY_SINCE_CAP_PERIODS
         self._was_detected = False
+        if self._schedule is not None:
+            self._schedule.reset(1)  # no burst running, no refractory time
 
     def reset(self, z: float, lfp: Any) -> np.ndarray:
         """Start an episode with its first period's measurements; the first command."""
@@ -467,6 +481,7 @@ class DeviceController:
         # 4. Act (float32 observation, widened exactly).
         np.copyto(self._obs64, self._obs32)
         self.policy.act_row(self._obs64_row, self._proposal_row)
+        proposal = self._proposal_row
         if self._map_lower is not None:
             # A fraction of the window: a_min + f (top - a_min), the top as observed.
             lo, row, top_at = self._map_lower, self._proposal_row, self._program_at + c
@@ -474,15 +489,22 @@ class DeviceController:
             for j in range(c):
                 row[j] = lo[j] + row[j] * (obs64[top_at + j] - lo[j])
         elif self._box:
-            # Into the box the shield allows from the previous command (0 holds).
+            # Into the box the shield allows from the previous command (0 holds), or a burst
+            # decided at a detection and run at the stimulator's ramps.
             prev = np.array([self._prev], dtype=float)
             lo, hi = self.shield.bounds(prev)
-            box = box_command(self._proposal, prev, lo, hi, self.shield.limits.total_ma)
-            self._proposal_row[:] = box[0]
+            total = self.shield.limits.total_ma
+            if self._schedule is None:
+                cmd_row = box_command(self._proposal, prev, lo, hi, total)
+            else:
+                detected = np.array([o[self._detected_at] > 0.5])
+                target, _ = self._schedule.step(
+                    detected, self._proposal, self._burst_top, np.asarray(self._lower, float)
+                )
+                cmd_row = within_bounds(target, lo, hi, total)
+            proposal = cmd_row[0]
         # 5. Shield, from the previous command.
-        u, self.fallback, self.override = self.shield.project_values(
-            self._proposal_row.tolist(), self._prev
-        )
+        u, self.fallback, self.override = self.shield.project_values(proposal.tolist(), self._prev)
         cmd = self.command
         for j in range(c):
             cmd[j] = u[j]

@@ -330,6 +330,72 @@ class FeasibleBoxAction(gym.vector.VectorActionWrapper):
         return box_command(a, prev, lo, hi, sh.limits.total_ma)
 
 
+DETECTED_INDEX = 6
+"""The detection flag's place in the observation after the applied channels (``6 + C``)."""
+
+
+class BurstAction(gym.vector.VectorWrapper):
+    """An event-triggered action (:mod:`neuromod.burst`): the policy's action ``[-1, 1]^(C+1)``
+    decides a burst's amplitude per channel and its length, read only at a decision (a
+    detection outside a burst and its refractory time); ``info["decision"]`` marks the periods
+    where it was read. The burst's command moves toward its target inside the box the shield
+    allows this period (:func:`safety.feasible.within_bounds`), so the shield never rewrites
+    it. Needs the device's seizure detector."""
+
+    def __init__(self, env: VectorEnv, burst: Any = None) -> None:
+        from neuromod.burst import BurstConfig, BurstSchedule
+
+        super().__init__(env)
+        loop = env.unwrapped.loop
+        if loop.detector is None:
+            raise ValueError("BurstAction needs the device's seizure detector ([detector])")
+        self._guard = _shield_wrapper(env)
+        c = loop.limits.n_channels
+        cfg = burst if isinstance(burst, BurstConfig) else BurstConfig(**(burst or {}))
+        self.burst = cfg
+        self._schedule = BurstSchedule(cfg, loop.dt_s, c)
+        self._schedule.reset(self.num_envs)
+        self._lower = np.asarray(loop.limits.lower_ma, dtype=np.float64)
+        top = np.broadcast_to(np.asarray(loop.limits.upper_ma, float), (self.num_envs, c))
+        if loop.program is not None:
+            top = np.minimum(top, loop.program.upper_ma)
+        self._top = np.array(top, dtype=np.float64)
+        self._det = DETECTED_INDEX + c
+        self._obs: np.ndarray | None = None
+        self.single_action_space = spaces.Box(-1.0, 1.0, shape=(c + 1,), dtype=np.float64)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        amap = feasible_action_map(loop, self._guard)
+        amap.update(kind="burst", burst=cfg.as_dict(), detected_index=int(self._det))
+        self.metadata = {**env.metadata, "action_map": amap}
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._schedule.reset(self.num_envs)
+        self._obs = np.asarray(obs)
+        return obs, info
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        from safety.feasible import within_bounds
+
+        if self._obs is None:
+            raise RuntimeError("BurstAction: reset() before step()")
+        a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        detected = self._obs[:, self._det] > 0.5
+        target, decision = self._schedule.step(detected, a, self._top, self._lower)
+        sh = self._guard.shield
+        prev = self._guard.previous_ma
+        lo, hi = sh.bounds(prev)
+        cmd = within_bounds(target, lo, hi, sh.limits.total_ma)
+        obs, reward, terminated, truncated, info = self.env.step(cmd)
+        info = dict(info)
+        info["decision"] = decision
+        done = np.asarray(terminated) | np.asarray(truncated)
+        if done.any():
+            self._schedule.reset_rows(done)
+        self._obs = np.asarray(obs)
+        return obs, reward, terminated, truncated, info
+
+
 def feasible_action_map(loop: PatientLoop, guard: VectorShieldWrapper) -> dict[str, Any]:
     """The ``action_map`` of :class:`FeasibleBoxAction`: the kind, the limits, the period and
     the command before the first period (to rebuild the shield's bounds), and where the

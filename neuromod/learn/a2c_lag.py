@@ -40,12 +40,26 @@ def update(
     """One actor step and one critic step on the whole rollout; returns the losses."""
     # The priced advantage: A = (A_r - sum_i lambda_i A_ci) / (1 + sum_i lambda_i), with A_r
     # standardised and each A_ci centred first (``normalize_advantages``).
-    adv = priced_advantage(accountant, batch.advantages, cfg.normalize_advantages)
+    mask = batch.decision
+    logp, entropy = actor.log_prob_entropy(batch.obs, batch.actions)
+    if mask is None:
+        adv = priced_advantage(accountant, batch.advantages, cfg.normalize_advantages)
+        policy_loss = -(logp * adv).mean()
+        ent = entropy.mean()
+    else:
+        # An event-triggered action: the policy gradient of the decisions only.
+        adv = torch.zeros(batch.size, device=batch.advantages.device)
+        if int(mask.sum()) > 1:
+            adv[mask] = priced_advantage(
+                accountant, batch.advantages[mask], cfg.normalize_advantages
+            )
+        w = mask.float()
+        m = w.sum().clamp(min=1.0)
+        policy_loss = -(logp * adv * w).sum() / m
+        ent = (entropy * w).sum() / m
 
     # Actor: the policy gradient with the priced advantage.
-    logp, entropy = actor.log_prob_entropy(batch.obs, batch.actions)
-    policy_loss = -(logp * adv).mean()
-    actor_loss = policy_loss - cfg.ent_coef * entropy.mean()
+    actor_loss = policy_loss - cfg.ent_coef * ent
     actor_opt.zero_grad(set_to_none=True)
     actor_loss.backward()
     nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
@@ -67,7 +81,7 @@ def update(
         approx_kl = ((log_ratio.exp() - 1) - log_ratio).mean()
     return {
         "policy_loss": float(policy_loss.detach()),
-        "entropy": float(entropy.mean().detach()),
+        "entropy": float(ent.detach()),
         "approx_kl": float(approx_kl),
         "value_loss": value_loss.detach().tolist(),
         "gradient_steps": 1,

@@ -43,7 +43,18 @@ def update(
     """Several epochs of clipped-surrogate minibatch steps; returns the update's losses."""
     # The priced advantage: A = (A_r - sum_i lambda_i A_ci) / (1 + sum_i lambda_i), with A_r
     # standardised and each A_ci centred first (``normalize_advantages``).
-    adv = priced_advantage(accountant, batch.advantages, cfg.normalize_advantages)
+    mask = batch.decision
+    if mask is None:
+        adv = priced_advantage(accountant, batch.advantages, cfg.normalize_advantages)
+    else:
+        # An event-triggered action: the advantage of the decisions only, standardised among
+        # them; the other transitions carry no policy gradient (weight 0).
+        adv = torch.zeros(batch.size, device=batch.advantages.device)
+        if int(mask.sum()) > 1:
+            adv[mask] = priced_advantage(
+                accountant, batch.advantages[mask], cfg.normalize_advantages
+            )
+        weight = mask.float()
 
     n = batch.size
     mb_size = max(1, -(-n // cfg.num_minibatches))
@@ -63,8 +74,15 @@ def update(
             ratio = log_ratio.exp()
             a = adv[idx]
             surrogate = torch.min(ratio * a, ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef) * a)
-            policy_loss = -surrogate.mean()
-            actor_loss = policy_loss - cfg.ent_coef * entropy.mean()
+            if mask is None:
+                policy_loss = -surrogate.mean()
+                ent = entropy.mean()
+            else:
+                w = weight[idx]
+                m = w.sum().clamp(min=1.0)
+                policy_loss = -(surrogate * w).sum() / m
+                ent = (entropy * w).sum() / m
+            actor_loss = policy_loss - cfg.ent_coef * ent
             actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
             nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
@@ -80,10 +98,14 @@ def update(
 
             with torch.no_grad():
                 # Schulman's unbiased, positive KL estimate (k3): E[(rho - 1) - log rho].
-                approx_kl = ((ratio - 1) - log_ratio).mean()
-                clipped = ((ratio - 1).abs() > cfg.clip_coef).float().mean()
+                k3 = (ratio - 1) - log_ratio
+                out = ((ratio - 1).abs() > cfg.clip_coef).float()
+                if mask is None:
+                    approx_kl, clipped = k3.mean(), out.mean()
+                else:
+                    approx_kl, clipped = (k3 * w).sum() / m, (out * w).sum() / m
                 sums += torch.stack(
-                    [policy_loss.detach(), entropy.mean().detach(), approx_kl, clipped]
+                    [policy_loss.detach(), ent.detach(), approx_kl, clipped]
                     + [torch.ones((), device=adv.device)]
                 )
                 value_sums += value_loss.detach()

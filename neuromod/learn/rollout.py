@@ -63,6 +63,10 @@ class Rollout:
     """(M, obs_dim) float32: those final observations, normalised."""
     episodes: list[dict[str, Any]] = field(default_factory=list)
     """Episodes that ended in this rollout: ``return``, ``length``, ``cost`` (n_costs,) sums."""
+    decision: np.ndarray | None = None
+    """(T, n) bool: the periods whose action the env read (``info["decision"]``, an
+    event-triggered action such as :class:`~neuromod.envs.neuromod_env.BurstAction`); None:
+    every period's action is read."""
     shield_interventions: int | None = None
     """Steps in which the env's shield changed the command (``info["shield"]["intervened"]``,
     valid steps; None: the env reports no shield). With actions feasible by construction
@@ -152,6 +156,10 @@ class Collector:
                 torch.from_numpy(obs_n).to(device), noise.to(device, non_blocking=True)
             )
             next_obs, reward, term, ended, valid, cost, info = self._env_step(u.cpu().numpy(), t)
+            if isinstance(info, dict) and "decision" in info:
+                if r.decision is None:
+                    r.decision = np.ones((steps, n), dtype=bool)
+                r.decision[t] = np.asarray(info["decision"], dtype=bool).reshape(n)
             sh = info.get("shield") if isinstance(info, dict) else None
             if isinstance(sh, dict) and "intervened" in sh:
                 iv = np.asarray(sh["intervened"], dtype=bool).reshape(-1)
@@ -312,6 +320,9 @@ class Batch:
     """(B, 1 + K) critic targets, TD(lambda) returns standardised by the return statistics."""
     values: torch.Tensor
     """(B, 1 + K) the critics' standardised predictions at collection (for diagnostics)."""
+    decision: torch.Tensor | None = None
+    """(B,) bool: the transitions whose action the env read (None: all); the policy
+    gradient is taken on these only, the critics learn on every transition."""
 
     @property
     def size(self) -> int:

@@ -324,6 +324,9 @@ def _batch(
         advantages=adv[valid],
         targets=((ret - mu) / sigma)[valid],
         values=std_values[valid],
+        decision=None
+        if rollout.decision is None
+        else torch.from_numpy(rollout.decision).to(device)[valid],
     )
 
 
@@ -361,6 +364,7 @@ def _metrics(
         ),
         "budget": dict(budgets),
         "lambda": accountant.multipliers,
+        "decisions": None if rollout.decision is None else int(rollout.decision[valid].sum()),
         "shield_intervention_pct": None
         if rollout.shield_interventions is None
         else 100.0 * rollout.shield_interventions / max(rollout.steps, 1),

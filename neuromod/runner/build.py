@@ -121,11 +121,15 @@ def learner_action_wrapper(env: Any, s: Scenario) -> Any:
     """The training env as the learner acts on it: into the shield's box this period
     (``feasible_box``), on fractions of each programmed window (``window_fraction``) or in
     mA (``ma``)."""
-    from neuromod.envs.neuromod_env import FeasibleBoxAction, WindowFractionAction
+    from neuromod.envs.neuromod_env import BurstAction, FeasibleBoxAction, WindowFractionAction
 
     kind = learner_action(s)
     if kind == "feasible_box":
         return FeasibleBoxAction(env)
+    if kind == "burst":
+        from neuromod.scenario.validation import burst_config
+
+        return BurstAction(env, burst_config(s))  # a burst decided at each detection
     if kind == "window_fraction":
         return WindowFractionAction(env)  # the learner acts on fractions of each window
     return env

@@ -300,12 +300,19 @@ class Learner(_Strict):
     """Training episode length, s (None: ``evaluation.episode_s``)."""
     config: dict[str, Any] = Field(default_factory=dict)
     """Overrides of the learner's config fields (``PPOLagConfig`` / ``A2CLagConfig``)."""
-    action: Literal["feasible_box", "window_fraction", "ma"] | None = None
+    action: Literal["feasible_box", "window_fraction", "ma", "burst"] | None = None
     """What the policy's action means (None: ``feasible_box``). ``feasible_box``: [-1, 1] per
     channel mapped into the box the shield allows this period (0 holds, +1 the box's top;
     :mod:`safety.feasible`), so the shield never rewrites it; ``window_fraction``: [0, 1] of
     each patient's programmed window (programmed cohorts only), ramps left to the shield;
-    ``ma``: the amplitude itself, the window the action box (cohort programming only)."""
+    ``ma``: the amplitude itself, the window the action box (cohort programming only);
+    ``burst``: a burst's amplitude and length, decided at each detection (needs a
+    ``[detector]``; :mod:`neuromod.burst`)."""
+    burst: dict[str, float] = Field(default_factory=dict)
+    """``burst`` actions: the programmed burst they are read around and its range
+    (:class:`neuromod.burst.BurstConfig`: ``duration_s``, ``min_s``, ``max_s``,
+    ``refractory_s``, ``amplitude_centre``, ``max_per_day``; ``duration_s``,
+    ``refractory_s`` and ``max_per_day`` default to ``[baselines.responsive]``'s)."""
     memory: bool | None = None
     """Whether the observation carries the device's memory of its own delivery (the dose
     over 10 s and 60 s, the time since stimulation was last on; with a detector its

@@ -248,6 +248,30 @@ def _semantic_problems(s: Scenario, limits: Any) -> list[Problem]:
                 "ma, or programming.mode = 'per_patient')",
             )
         )
+    if s.learner.action == "burst" and s.detector is None and not walker:
+        out.append(
+            Problem(
+                "learner.action",
+                "'burst' acts on the seizure detector, and the scenario has none (allowed: "
+                "add a [detector] section, or feasible_box)",
+            )
+        )
+    if s.learner.burst:
+        from neuromod.burst import BurstConfig
+
+        known = set(BurstConfig.__dataclass_fields__)
+        for k in s.learner.burst:
+            if k not in known:
+                out.append(
+                    Problem(
+                        f"learner.burst.{k}", f"unknown key (allowed: {', '.join(sorted(known))})"
+                    )
+                )
+        if all(k in known for k in s.learner.burst):
+            try:
+                burst_config(s)
+            except ValueError as e:
+                out.append(Problem("learner.burst", str(e).removeprefix("burst: ")))
     if s.learner.action == "ma" and s.programming.per_patient:
         out.append(
             Problem(
@@ -451,3 +475,20 @@ def load_scenario(path: str | Path) -> Scenario:
     except OSError as e:
         raise ScenarioError([Problem("", f"cannot be read ({e.strerror})")], str(p)) from None
     return loads_scenario(text, str(p))
+
+
+def burst_config(s: Scenario):
+    """The scenario's :class:`neuromod.burst.BurstConfig`: ``learner.burst`` over the
+    responsive baseline's programmed burst (its length, refractory time and daily cap)."""
+    from neuromod.burst import BurstConfig
+
+    r = s.baselines.responsive
+    kw = {
+        "duration_s": float(r.burst_s),
+        "refractory_s": float(r.refractory_s),
+        "max_per_day": int(r.max_per_day),
+    }
+    kw.update(s.learner.burst)
+    if "max_per_day" in kw:
+        kw["max_per_day"] = int(kw["max_per_day"])
+    return BurstConfig(**kw)
