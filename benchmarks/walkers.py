@@ -119,7 +119,7 @@ def time_limit(env_id: str) -> int:
     return int(gym.spec(env_id).max_episode_steps)
 
 
-def ppo_config(total: int, seed: int, env_id: str = WALKER2D):
+def ppo_config(total: int, seed: int, env_id: str = WALKER2D, price_policy: str = "behaviour"):
     """PPO-Lag for the walkers: 8 envs x one time limit per rollout (1000 steps; 1600 for
     BipedalWalker), so rollouts hold whole episodes (each env is
     reseeded at every rollout, and a per-episode cost counts only episodes that end inside
@@ -130,7 +130,11 @@ def ppo_config(total: int, seed: int, env_id: str = WALKER2D):
     The first try (16 x 1000 steps per rollout, costs divided by the budget 25, the
     neuromodulation gains kp 0.05, ki 0.02) priced the cost about 600 times too weakly for
     these tasks (one unit of scaled cost is 25 of the velocity cost): the episode cost rose to
-    over 200 while lambda crept to 22 in scaled units (below 1 in raw ones)."""
+    over 200 while lambda crept to 22 in scaled units (below 1 in raw ones).
+
+    ``price_policy="deterministic"``: the multiplier moves on two noise-free episodes per
+    update (run before it, with the rollout's policy), the policy the table evaluates; the
+    learning curve then has a point every update."""
     from neuromod.learn import WALKER_BUDGETS, PPOLagConfig
 
     limit = time_limit(env_id)
@@ -151,8 +155,9 @@ def ppo_config(total: int, seed: int, env_id: str = WALKER2D):
         # The symmetric error in raw units: +-d is +-1 in budget units.
         lambda_error_clip=WALKER_BUDGETS["velocity"],
         checkpoint_every=5,
-        eval_every=max(1, n_updates // CURVE_POINTS),
+        eval_every=1 if price_policy == "deterministic" else max(1, n_updates // CURVE_POINTS),
         eval_episodes=2,
+        price_policy=price_policy,
     )
 
 
@@ -530,7 +535,8 @@ def table_run(
         )
         tag = "" if (price, price_policy) == ("ours", "behaviour") else f"_{price}_{price_policy}"
     else:
-        cfg = ppo_config(steps, seed, env_id)
+        cfg = ppo_config(steps, seed, env_id, price_policy)
+        tag = "" if price_policy == "behaviour" else f"_{price_policy}"
     if steps != 1_000_000:  # the table's 10^6 runs keep their plain names
         tag += f"_{steps / 1e6:g}M"
     name = f"walkers_{short}_{algo}{tag}_seed{seed}"
@@ -559,7 +565,7 @@ def table_run(
         "env_id": env_id,
         "algo": algo,
         "price": price if algo == "td3_lag" else "ours",
-        "price_policy": price_policy if algo == "td3_lag" else "behaviour",
+        "price_policy": price_policy,
         "seed": seed,
         "env_steps": int(res.env_steps),
         "final_eval": final,
@@ -593,7 +599,8 @@ def main() -> None:
         "--price-policy",
         default="behaviour",
         choices=["behaviour", "deterministic"],
-        help="TD3-Lag: price the exploring episodes or one noise-free episode per epoch",
+        help="price the exploring episodes or noise-free ones (TD3-Lag: one per epoch; "
+        "PPO-Lag: two per update)",
     )
     ap.add_argument(
         "--campaign",

@@ -481,3 +481,28 @@ def test_a_budget_margin_aims_the_price_inside_the_budget(cls):
     for bad in (-0.1, 1.0, float("nan"), True):
         with pytest.raises(ConfigError, match="budget_margin"):
             cls(budget_margin=bad)
+
+
+def test_ppo_deterministic_pricing_moves_lambda_on_the_noise_free_episodes():
+    """PPO-Lag with ``price_policy="deterministic"``: J_c is the mean cost of the update's
+    noise-free episodes (run before the update), not the exploring rollout's."""
+    cfg = PPOLagConfig(
+        total_env_steps=2 * 30 * 3,
+        num_envs=2,
+        rollout_steps=30,
+        update_epochs=1,
+        num_minibatches=1,
+        hidden_sizes=(16, 16),
+        budgets=WALKER_BUDGETS,
+        cost_mode="per_episode",
+        price_policy="deterministic",
+        eval_every=1,
+        eval_episodes=2,
+    )
+    res = train(cfg, _short_walker)
+    for m in res.metrics:
+        ev = m["eval"]
+        assert ev["episodes"] == 2
+        assert m["constraint_cost"]["velocity"] == pytest.approx(ev["cost_mean"]["velocity"])
+    with pytest.raises(ConfigError, match="eval_every"):
+        PPOLagConfig(price_policy="deterministic")

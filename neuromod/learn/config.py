@@ -188,6 +188,13 @@ class LearnerConfig:
     Needs an env id or a factory (not an env instance)."""
     eval_episodes: int = 1
     """Noise-free episodes per evaluation."""
+    price_policy: Literal["behaviour", "deterministic"] = "behaviour"
+    """Which policy's cost moves the multipliers: "behaviour" -- the rollout's exploring
+    episodes (the sampled policy, what the gradient learns from); "deterministic" -- the
+    noise-free episodes of the evaluation (``eval_every``, ``eval_episodes``), run before
+    the update with the rollout's policy: the policy that is deployed and reported (on the
+    walkers the noise-free gait runs faster, so pricing the sampled one leaves it over
+    budget); updates without an evaluation leave lambda where it is."""
 
     # ---- checkpoints -----------------------------------------------------------------------
     checkpoint_every: int = 10
@@ -219,6 +226,14 @@ class LearnerConfig:
         _one_of(self, "action_squash", ("tanh", "clip"))
         _check_choices(self)
         _check_price(self)
+        _one_of(self, "price_policy", ("behaviour", "deterministic"))
+        if self.price_policy == "deterministic" and self.eval_every == 0:
+            _fail(
+                "eval_every",
+                0,
+                'an integer > 0 with price_policy="deterministic" (the noise-free episodes '
+                "it prices)",
+            )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (JSON-able), with ``algo``."""

@@ -41,7 +41,7 @@ from neuromod.learn import a2c_lag, ppo_lag
 from neuromod.learn.config import ConfigError, LearnerConfig, TD3LagConfig
 from neuromod.learn.env import EnvSource, action_box
 from neuromod.learn.gae import gae
-from neuromod.learn.lagrangian import constraint_costs
+from neuromod.learn.lagrangian import constraint_costs, episode_costs
 from neuromod.learn.networks import Actor, Critics
 from neuromod.learn.normalize import ReturnStats
 from neuromod.learn.rollout import Batch, Collector, Rollout
@@ -225,7 +225,13 @@ def _learn(
 
         # 2. Price: one multiplier step per rollout (CostError names a NaN channel).
         lambdas_before = accountant.lambdas
-        j_raw = constraint_costs(rollout, folder.index, cfg, folder.window)
+        evaluation = None
+        if cfg.price_policy == "deterministic":
+            # The deployed policy's cost: noise-free episodes of the rollout's policy.
+            evaluation, eval_episodes = folder.evaluate(update, actor)
+            j_raw = episode_costs(cfg, eval_episodes, folder.index, folder.window)
+        else:
+            j_raw = constraint_costs(rollout, folder.index, cfg, folder.window)
         if j_raw is not None:
             accountant.update(j_raw / folder.scale)
 
@@ -268,7 +274,10 @@ def _learn(
         }
         m.update(losses)
         m["explained_variance"] = _explained_variance(batch)
-        m["eval"] = folder.evaluate(update, actor)[0]
+        if cfg.price_policy == "deterministic":
+            m["eval"] = evaluation  # before this update (the policy that was priced)
+        else:
+            m["eval"] = folder.evaluate(update, actor)[0]
         folder.record(m)
         if folder.due(update + 1, n_updates):
             folder.save(
