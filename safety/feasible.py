@@ -9,7 +9,8 @@ channel from its hold point ``h = clip(u0, lo, hi)`` toward one edge of its box:
     v_c = h_c + f_c (hi_c - h_c)   if f_c >= 0,     v_c = h_c + f_c (h_c - lo_c)   if f_c < 0,
 
 so ``f = 0`` holds the command (also where the box is lopsided, as at 0 mA, where the ramp
-allows only a rise), ``f = +1`` asks for the box's top and ``-1`` for its floor, and a
+allows only a rise), ``f = +1`` asks for the box's top and ``-1`` for its floor (with
+``centre="middle"``, ``h`` is the box's middle instead and the map is linear), and a
 zero-width box (a pinned channel, a window whose floor is its top) gives its one value for
 every ``f``. Where the channels together would break the total-current cap, each channel's
 excess over its floor shrinks by one common factor
@@ -31,12 +32,19 @@ FEASIBLE_BOX = "feasible_box"
 """The ``action_map`` kind of an action mapped into the shield's box (:func:`box_command`)."""
 
 
+CENTRES = ("hold", "middle")
+"""What an action of 0 asks for: the previous command (``hold``) or the box's middle
+(``middle``: the map is then linear from [-1, 1] onto the box, and at an edge of the window,
+where the box is lopsided, 0 moves the command inward)."""
+
+
 def box_command(
     action: np.ndarray,
     previous_ma: np.ndarray,
     lower: np.ndarray,
     upper: np.ndarray,
     total_ma: float,
+    centre: str = "hold",
 ) -> np.ndarray:
     """``(n, C)`` commands, mA, from actions ``(n, C)`` in [-1, 1] (clipped there; NaN: 0),
     the previous commands and the bounds ``(lower, upper)`` the shield computes from them
@@ -47,7 +55,12 @@ def box_command(
     hi = np.atleast_2d(np.asarray(upper, dtype=np.float64))
     prev = np.atleast_2d(np.asarray(previous_ma, dtype=np.float64))
     f = np.clip(np.where(np.isfinite(f), f, 0.0), -1.0, 1.0)
-    h = np.minimum(np.maximum(np.where(np.isfinite(prev), prev, lo), lo), hi)
+    if centre == "middle":
+        h = 0.5 * lo + 0.5 * hi
+    elif centre == "hold":
+        h = np.minimum(np.maximum(np.where(np.isfinite(prev), prev, lo), lo), hi)
+    else:
+        raise ValueError(f"centre: {centre!r} (allowed: {', '.join(CENTRES)})")
     v = np.where(f >= 0.0, h + f * (hi - h), h + f * (h - lo))
     return within_bounds(v, lo, hi, total_ma)
 

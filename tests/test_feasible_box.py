@@ -24,7 +24,7 @@ from neuromod.learn.networks import Actor
 from neuromod.runner.build import make_env
 from neuromod.scenario import load_scenario
 from safety import Shield, StimulationLimits
-from safety.feasible import box_command
+from safety.feasible import CENTRES, box_command
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -79,7 +79,7 @@ def test_every_mapped_action_is_inside_every_bound_and_the_shield_passes_it(c, n
     prev = np.maximum(prev, lo_w)
     a = np.array(data.draw(st.lists(ACTIONS, min_size=n * c, max_size=n * c))).reshape(n, c)
     lo, hi = shield.bounds(prev)
-    u = box_command(a, prev, lo, hi, lim.total_ma)
+    u = box_command(a, prev, lo, hi, lim.total_ma, data.draw(st.sampled_from(CENTRES)))
     assert np.all(np.isfinite(u))
     assert np.all(u >= lo) and np.all(u <= hi)
     assert np.all(u.sum(axis=1) <= lim.total_ma)
@@ -199,15 +199,15 @@ def _box_controller(loop, amap, seed: int = 0) -> LearnedController:
 
 
 @pytest.mark.parametrize(
-    ("name", "memory"),
+    ("name", "memory", "centre"),
     [
-        ("quickstart", False),
-        ("kuramoto_dbsgym", False),
-        ("quickstart", True),
-        ("epilepsy_rns", True),
+        ("quickstart", False, "hold"),
+        ("kuramoto_dbsgym", False, "middle"),
+        ("quickstart", True, "middle"),
+        ("epilepsy_rns", True, "hold"),
     ],
 )
-def test_the_runtime_maps_into_the_box_as_the_stack_does(name, memory, tmp_path):
+def test_the_runtime_maps_into_the_box_as_the_stack_does(name, memory, centre, tmp_path):
     """Commands equal to the stack's (and with the memory entries, whose observation the
     runtime computes itself: equal commands over episodes need them equal)."""
     s = _short(name)
@@ -215,7 +215,7 @@ def test_the_runtime_maps_into_the_box_as_the_stack_does(name, memory, tmp_path)
     env = make_env(s, "eval")
     try:
         loop = env.unwrapped.loop
-        amap = FeasibleBoxAction(env).metadata["action_map"]
+        amap = FeasibleBoxAction(env, centre).metadata["action_map"]
         ctrl = _box_controller(loop, amap)
         w = env
         write_controller(
@@ -237,6 +237,7 @@ def test_the_runtime_maps_into_the_box_as_the_stack_does(name, memory, tmp_path)
     manifest = json.loads((tmp_path / MANIFEST_FILE).read_text())
     assert manifest["format_version"] == 2 and manifest["action_map"]["kind"] == "feasible_box"
     assert ("memory" in manifest) == memory
+    assert manifest["action_map"]["centre"] == centre
     if memory:
         assert manifest["observation"][-1] in ("since_stim_on", "since_detect_onset")
     # The runtime refuses an action map it does not know, in one line.

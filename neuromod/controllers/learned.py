@@ -194,7 +194,7 @@ class LearnedController:
         lo, hi = shield.bounds(prev)
         total = shield.limits.total_ma
         if schedule is None:
-            u = box_command(f, prev, lo, hi, total)
+            u = box_command(f, prev, lo, hi, total, m.get("centre", "hold"))
         else:
             # A burst decided at a detection, run at the stimulator's ramps.
             detected = raw[:, m["detected_index"]] > 0.5
@@ -225,6 +225,8 @@ def _checked_action_map(m: dict | None) -> dict | None:
                 "burst": BurstConfig(**m["burst"]).as_dict(),
                 "detected_index": int(m["detected_index"]),
             }
+        if m["kind"] == FEASIBLE_BOX:
+            extra = {"centre": str(m.get("centre", "hold"))}
         return {
             **extra,
             "kind": m["kind"],

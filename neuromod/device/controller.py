@@ -233,7 +233,11 @@ def write_controller(
     }
     amap = getattr(controller, "action_map", None)
     if amap is not None and amap.get("kind") == FEASIBLE_BOX:
-        manifest["action_map"] = {"kind": FEASIBLE_BOX, "n_channels": int(amap["n_channels"])}
+        manifest["action_map"] = {
+            "kind": FEASIBLE_BOX,
+            "n_channels": int(amap["n_channels"]),
+            "centre": str(amap.get("centre", "hold")),
+        }
     if amap is not None and amap.get("kind") == BURST:
         if det is None:
             raise ExportError("a burst policy needs the device's seizure detector")

@@ -58,7 +58,7 @@ from neuromod.memory import (
     MEMORY_SINCE_CAP_S,
     memory_rate,
 )
-from safety.feasible import FEASIBLE_BOX, box_command, within_bounds
+from safety.feasible import CENTRES, FEASIBLE_BOX, box_command, within_bounds
 from safety.limits import StimulationLimits
 from safety.shield import Shield
 
@@ -264,6 +264,11 @@ class DeviceController:
                 "a policy acting on fractions of the window needs a programmed patient"
             )
         self._box = kind in (FEASIBLE_BOX, BURST)
+        self._centre = "hold" if action_map is None else str(action_map.get("centre", "hold"))
+        if self._centre not in CENTRES:
+            raise ValueError(
+                f"action_map centre {self._centre!r} is unknown (allowed: hold, middle)"
+            )
         self._schedule: BurstSchedule | None = None
         if kind == BURST:
             self._schedule = BurstSchedule(BurstConfig(**action_map["burst"]), self.dt_s, c)
@@ -495,7 +500,7 @@ class DeviceController:
             lo, hi = self.shield.bounds(prev)
             total = self.shield.limits.total_ma
             if self._schedule is None:
-                cmd_row = box_command(self._proposal, prev, lo, hi, total)
+                cmd_row = box_command(self._proposal, prev, lo, hi, total, self._centre)
             else:
                 detected = np.array([o[self._detected_at] > 0.5])
                 target, _ = self._schedule.step(

@@ -311,14 +311,21 @@ class FeasibleBoxAction(gym.vector.VectorActionWrapper):
     it unchanged: an intervention then means a fault. ``metadata["action_map"]`` (kind
     ``feasible_box``) carries what a controller needs to make the same map."""
 
-    def __init__(self, env: VectorEnv) -> None:
+    def __init__(self, env: VectorEnv, centre: str = "hold") -> None:
+        from safety.feasible import CENTRES
+
         super().__init__(env)
+        if centre not in CENTRES:
+            raise ValueError(f"centre: {centre!r} (allowed: {', '.join(CENTRES)})")
+        self.centre = centre
         self._guard = _shield_wrapper(env)
         c = self._guard.shield.n_channels
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(c,), dtype=np.float64)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
         loop = env.unwrapped.loop
-        self.metadata = {**env.metadata, "action_map": feasible_action_map(loop, self._guard)}
+        amap = feasible_action_map(loop, self._guard)
+        amap["centre"] = centre
+        self.metadata = {**env.metadata, "action_map": amap}
 
     def actions(self, actions: Any) -> np.ndarray:
         from safety.feasible import box_command
@@ -327,7 +334,7 @@ class FeasibleBoxAction(gym.vector.VectorActionWrapper):
         sh = self._guard.shield
         prev = self._guard.previous_ma
         lo, hi = sh.bounds(prev)
-        return box_command(a, prev, lo, hi, sh.limits.total_ma)
+        return box_command(a, prev, lo, hi, sh.limits.total_ma, self.centre)
 
 
 DETECTED_INDEX = 6

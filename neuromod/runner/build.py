@@ -125,7 +125,7 @@ def learner_action_wrapper(env: Any, s: Scenario) -> Any:
 
     kind = learner_action(s)
     if kind == "feasible_box":
-        return FeasibleBoxAction(env)
+        return FeasibleBoxAction(env, s.learner.box_centre)
     if kind == "burst":
         from neuromod.scenario.validation import burst_config
 

@@ -308,6 +308,9 @@ class Learner(_Strict):
     ``ma``: the amplitude itself, the window the action box (cohort programming only);
     ``burst``: a burst's amplitude and length, decided at each detection (needs a
     ``[detector]``; :mod:`neuromod.burst`)."""
+    box_centre: Literal["hold", "middle"] = "hold"
+    """``feasible_box``: what an action of 0 asks for, the previous command (``hold``) or the
+    box's middle (``middle``, a linear map onto the box; :mod:`safety.feasible`)."""
     burst: dict[str, float] = Field(default_factory=dict)
     """``burst`` actions: the programmed burst they are read around and its range
     (:class:`neuromod.burst.BurstConfig`: ``duration_s``, ``min_s``, ``max_s``,
