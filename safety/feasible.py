@@ -32,10 +32,13 @@ FEASIBLE_BOX = "feasible_box"
 """The ``action_map`` kind of an action mapped into the shield's box (:func:`box_command`)."""
 
 
-CENTRES = ("hold", "middle")
-"""What an action of 0 asks for: the previous command (``hold``) or the box's middle
-(``middle``: the map is then linear from [-1, 1] onto the box, and at an edge of the window,
-where the box is lopsided, 0 moves the command inward)."""
+CENTRES = ("hold", "middle", "target")
+"""How an action becomes a command. ``hold``: 0 holds the previous command, +-1 the box's
+edges; ``middle``: linear from [-1, 1] onto the box (at an edge of the window, where the box
+is lopsided, 0 moves the command inward); ``target``: the action is a target in the whole
+amplitude window (linear from [-1, 1] onto [bottom, top], the patient's programmed top
+included) and the command is the point of this period's box nearest it, so the command
+moves toward the target as fast as the ramps allow, as the clinical controllers do."""
 
 
 def box_command(
@@ -45,6 +48,7 @@ def box_command(
     upper: np.ndarray,
     total_ma: float,
     centre: str = "hold",
+    window: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """``(n, C)`` commands, mA, from actions ``(n, C)`` in [-1, 1] (clipped there; NaN: 0),
     the previous commands and the bounds ``(lower, upper)`` the shield computes from them
@@ -55,6 +59,12 @@ def box_command(
     hi = np.atleast_2d(np.asarray(upper, dtype=np.float64))
     prev = np.atleast_2d(np.asarray(previous_ma, dtype=np.float64))
     f = np.clip(np.where(np.isfinite(f), f, 0.0), -1.0, 1.0)
+    if centre == "target":
+        if window is None:
+            raise ValueError('centre="target" needs the window (Shield.window)')
+        wlo = np.asarray(window[0], dtype=np.float64)
+        whi = np.asarray(window[1], dtype=np.float64)
+        return within_bounds(wlo + (f + 1.0) * 0.5 * (whi - wlo), lo, hi, total_ma)
     if centre == "middle":
         h = 0.5 * lo + 0.5 * hi
     elif centre == "hold":

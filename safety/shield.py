@@ -484,6 +484,12 @@ class Shield:
         self._local.solver = solver
 
     # ---- bounds ------------------------------------------------------------------------
+    @property
+    def window(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(bottom, top)`` of the amplitude window in force (read-only): ``(C,)`` each, the
+        top ``(n_envs, C)`` with programmed windows (charge bounds and programmed tops in)."""
+        return self._amin, self._amax
+
     def bounds(self, previous_ma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-env bounds in force after the previous command: ``(lo, hi)``.
 

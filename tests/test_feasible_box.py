@@ -79,7 +79,8 @@ def test_every_mapped_action_is_inside_every_bound_and_the_shield_passes_it(c, n
     prev = np.maximum(prev, lo_w)
     a = np.array(data.draw(st.lists(ACTIONS, min_size=n * c, max_size=n * c))).reshape(n, c)
     lo, hi = shield.bounds(prev)
-    u = box_command(a, prev, lo, hi, lim.total_ma, data.draw(st.sampled_from(CENTRES)))
+    centre = data.draw(st.sampled_from(CENTRES))
+    u = box_command(a, prev, lo, hi, lim.total_ma, centre, shield.window)
     assert np.all(np.isfinite(u))
     assert np.all(u >= lo) and np.all(u <= hi)
     assert np.all(u.sum(axis=1) <= lim.total_ma)
@@ -203,7 +204,7 @@ def _box_controller(loop, amap, seed: int = 0) -> LearnedController:
     [
         ("quickstart", False, "hold"),
         ("kuramoto_dbsgym", False, "middle"),
-        ("quickstart", True, "middle"),
+        ("quickstart", True, "target"),
         ("epilepsy_rns", True, "hold"),
     ],
 )

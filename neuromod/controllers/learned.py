@@ -194,7 +194,7 @@ class LearnedController:
         lo, hi = shield.bounds(prev)
         total = shield.limits.total_ma
         if schedule is None:
-            u = box_command(f, prev, lo, hi, total, m.get("centre", "hold"))
+            u = box_command(f, prev, lo, hi, total, m.get("centre", "hold"), shield.window)
         else:
             # A burst decided at a detection, run at the stimulator's ramps.
             detected = raw[:, m["detected_index"]] > 0.5

@@ -267,7 +267,7 @@ class DeviceController:
         self._centre = "hold" if action_map is None else str(action_map.get("centre", "hold"))
         if self._centre not in CENTRES:
             raise ValueError(
-                f"action_map centre {self._centre!r} is unknown (allowed: hold, middle)"
+                f"action_map centre {self._centre!r} is unknown (allowed: hold, middle, target)"
             )
         self._schedule: BurstSchedule | None = None
         if kind == BURST:
@@ -500,7 +500,9 @@ class DeviceController:
             lo, hi = self.shield.bounds(prev)
             total = self.shield.limits.total_ma
             if self._schedule is None:
-                cmd_row = box_command(self._proposal, prev, lo, hi, total, self._centre)
+                cmd_row = box_command(
+                    self._proposal, prev, lo, hi, total, self._centre, self.shield.window
+                )
             else:
                 detected = np.array([o[self._detected_at] > 0.5])
                 target, _ = self._schedule.step(

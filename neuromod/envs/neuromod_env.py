@@ -334,7 +334,7 @@ class FeasibleBoxAction(gym.vector.VectorActionWrapper):
         sh = self._guard.shield
         prev = self._guard.previous_ma
         lo, hi = sh.bounds(prev)
-        return box_command(a, prev, lo, hi, sh.limits.total_ma, self.centre)
+        return box_command(a, prev, lo, hi, sh.limits.total_ma, self.centre, sh.window)
 
 
 DETECTED_INDEX = 6

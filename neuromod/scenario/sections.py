@@ -308,9 +308,12 @@ class Learner(_Strict):
     ``ma``: the amplitude itself, the window the action box (cohort programming only);
     ``burst``: a burst's amplitude and length, decided at each detection (needs a
     ``[detector]``; :mod:`neuromod.burst`)."""
-    box_centre: Literal["hold", "middle"] = "hold"
-    """``feasible_box``: what an action of 0 asks for, the previous command (``hold``) or the
-    box's middle (``middle``, a linear map onto the box; :mod:`safety.feasible`)."""
+    box_centre: Literal["hold", "middle", "target"] = "hold"
+    """``feasible_box``: how an action becomes a command (:data:`safety.feasible.CENTRES`):
+    0 holds the previous command (``hold``); a linear map onto this period's box
+    (``middle``); or a target in the whole window, the command the box's point nearest it
+    (``target``: it moves toward the target at the ramps' rate, as the clinical controllers
+    do)."""
     burst: dict[str, float] = Field(default_factory=dict)
     """``burst`` actions: the programmed burst they are read around and its range
     (:class:`neuromod.burst.BurstConfig`: ``duration_s``, ``min_s``, ``max_s``,
