@@ -2,6 +2,7 @@
 outside the training distribution, beside its result on the usual held-out patients.
 
     python benchmarks/robustness.py quickstart --seeds 0-4
+    python benchmarks/robustness.py quickstart --seeds 0-4 --tag _issue29_dr   # a variant's runs
 
 Needs the seed runs of ``benchmarks/seeds.py`` (``benchmarks/results/runs/<scenario>_seeds/
 seed<k>``): each seed's trained policy (its checkpoint) and every clinical controller are
@@ -118,6 +119,15 @@ def analyse(nominal: dict[int, dict], results: list[dict]) -> dict[str, Any]:
     return table
 
 
+def seed_dir(root: Path, seed: int) -> Path | None:
+    """Seed ``seed``'s finished run under ``root``: ``seed<k>`` or, for a run with settings,
+    ``seed<k>__<setting>=<value>...`` (None: none finished)."""
+    for d in [root / f"seed{seed}", *sorted(root.glob(f"seed{seed}__*"))]:
+        if (d / "summary.json").exists():
+            return d
+    return None
+
+
 def main() -> None:
     from neuromod.sweep import parse_seeds
 
@@ -126,21 +136,24 @@ def main() -> None:
     ap.add_argument("--seeds", default="0-4")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--shifts", nargs="*", default=list(SHIFTS))
+    ap.add_argument(
+        "--tag", default="", help="the seed runs of a variant (benchmarks/seeds.py --tag)"
+    )
     args = ap.parse_args()
     out: dict[str, Any] = {"machine": machine(), "date": today()}
     for scen in args.scenarios:
-        root = RESULTS / "runs" / f"{scen}_seeds"
-        seeds = [
-            k for k in parse_seeds(args.seeds) if (root / f"seed{k}" / "summary.json").exists()
-        ]
-        nominal = {k: json.loads((root / f"seed{k}" / "summary.json").read_text()) for k in seeds}
-        tasks = [(str(root / f"seed{k}"), k, name) for k in seeds for name in args.shifts]
+        root = RESULTS / "runs" / f"{scen}_seeds{args.tag}"
+        dirs = {k: seed_dir(root, k) for k in parse_seeds(args.seeds)}
+        seeds = [k for k, d in dirs.items() if d is not None]
+        nominal = {k: json.loads((dirs[k] / "summary.json").read_text()) for k in seeds}
+        tasks = [(str(dirs[k]), k, name) for k in seeds for name in args.shifts]
         t0 = time.perf_counter()
         with ProcessPoolExecutor(args.workers) as pool:
             results = list(pool.map(_task, tasks))
         table = analyse(nominal, results)
         doc = {
             "scenario": scen,
+            "tag": args.tag,
             "seeds": seeds,
             "shifts": {k: SHIFTS[k] for k in args.shifts},
             "machine": machine(),
@@ -161,7 +174,7 @@ def main() -> None:
                 for r in results
             ],
         }
-        (RESULTS / f"{scen}_robustness.json").write_text(json.dumps(doc, indent=1) + "\n")
+        (RESULTS / f"{scen}_robustness{args.tag}.json").write_text(json.dumps(doc, indent=1) + "\n")
         out[scen] = {
             name: {
                 c: round(v["degradation_points"]["mean"], 2)
