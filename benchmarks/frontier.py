@@ -286,6 +286,12 @@ def main() -> None:
         help="evaluate nothing: place the learned controller of the committed seed runs "
         "against the committed frontiers, and redraw",
     )
+    ap.add_argument(
+        "--tag",
+        default="",
+        help="with --place: the learned controller of a variant's seed runs "
+        "(<scenario>_seeds<tag>.json), written to <scenario>_families_frontier<tag>.json",
+    )
     args = ap.parse_args()
     dest = RESULTS / f"{args.scenario}_families_frontier.json"
     if args.plot:
@@ -293,12 +299,14 @@ def main() -> None:
         return
     if args.place:
         doc = json.loads(dest.read_text())
-        runs = json.loads((RESULTS / f"{args.scenario}_seeds.json").read_text())["seeds"]
+        runs = json.loads((RESULTS / f"{args.scenario}_seeds{args.tag}.json").read_text())["seeds"]
         by = {x["seed"]: x for x in runs}
         for sd in doc["seeds"]:
             place_learned(sd, by.get(sd["seed"]))
-        dest.write_text(json.dumps(doc, indent=1) + "\n")
-        plot(args.scenario, doc, FIGURES / f"{args.scenario}_frontier.png")
+        doc["learned_from"] = f"{args.scenario}_seeds{args.tag}.json"
+        out = RESULTS / f"{args.scenario}_families_frontier{args.tag}.json"
+        out.write_text(json.dumps(doc, indent=1) + "\n")
+        plot(args.scenario, doc, FIGURES / f"{args.scenario}_frontier{args.tag}.png")
         print(json.dumps(_verdicts(doc)))
         return
     from neuromod.scenario import load_scenario

@@ -311,7 +311,7 @@ class FeasibleBoxAction(gym.vector.VectorActionWrapper):
     it unchanged: an intervention then means a fault. ``metadata["action_map"]`` (kind
     ``feasible_box``) carries what a controller needs to make the same map."""
 
-    def __init__(self, env: VectorEnv, centre: str = "hold") -> None:
+    def __init__(self, env: VectorEnv, centre: str = "target") -> None:
         from safety.feasible import CENTRES
 
         super().__init__(env)

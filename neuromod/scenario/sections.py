@@ -308,7 +308,7 @@ class Learner(_Strict):
     ``ma``: the amplitude itself, the window the action box (cohort programming only);
     ``burst``: a burst's amplitude and length, decided at each detection (needs a
     ``[detector]``; :mod:`neuromod.burst`)."""
-    box_centre: Literal["hold", "middle", "target"] = "hold"
+    box_centre: Literal["hold", "middle", "target"] = "target"
     """``feasible_box``: how an action becomes a command (:data:`safety.feasible.CENTRES`):
     0 holds the previous command (``hold``); a linear map onto this period's box
     (``middle``); or a target in the whole window, the command the box's point nearest it
