@@ -119,7 +119,13 @@ def time_limit(env_id: str) -> int:
     return int(gym.spec(env_id).max_episode_steps)
 
 
-def ppo_config(total: int, seed: int, env_id: str = WALKER2D, price_policy: str = "behaviour"):
+def ppo_config(
+    total: int,
+    seed: int,
+    env_id: str = WALKER2D,
+    price_policy: str = "behaviour",
+    budget_margin: float = 0.0,
+):
     """PPO-Lag for the walkers: 8 envs x one time limit per rollout (1000 steps; 1600 for
     BipedalWalker), so rollouts hold whole episodes (each env is
     reseeded at every rollout, and a per-episode cost counts only episodes that end inside
@@ -134,7 +140,9 @@ def ppo_config(total: int, seed: int, env_id: str = WALKER2D, price_policy: str 
 
     ``price_policy="deterministic"``: the multiplier moves on two noise-free episodes per
     update (run before it, with the rollout's policy), the policy the table evaluates; the
-    learning curve then has a point every update."""
+    learning curve then has a point every update. ``budget_margin``: the price aims that
+    fraction inside the budget (the verdict is on the 10 episodes' upper bound, a few cost
+    units above their mean)."""
     from neuromod.learn import WALKER_BUDGETS, PPOLagConfig
 
     limit = time_limit(env_id)
@@ -158,6 +166,7 @@ def ppo_config(total: int, seed: int, env_id: str = WALKER2D, price_policy: str 
         eval_every=1 if price_policy == "deterministic" else max(1, n_updates // CURVE_POINTS),
         eval_episodes=2,
         price_policy=price_policy,
+        budget_margin=budget_margin,
     )
 
 
@@ -506,6 +515,7 @@ def table_run(
     price: str = "ours",
     price_policy: str = "behaviour",
     code_commit: str | None = None,
+    budget_margin: float = 0.0,
     runs_dir: Path | None = None,
     stop_after_s: float | None = None,
 ) -> dict | None:
@@ -535,8 +545,10 @@ def table_run(
         )
         tag = "" if (price, price_policy) == ("ours", "behaviour") else f"_{price}_{price_policy}"
     else:
-        cfg = ppo_config(steps, seed, env_id, price_policy)
+        cfg = ppo_config(steps, seed, env_id, price_policy, budget_margin)
         tag = "" if price_policy == "behaviour" else f"_{price_policy}"
+        if budget_margin:
+            tag += f"_margin{budget_margin:g}"
     if steps != 1_000_000:  # the table's 10^6 runs keep their plain names
         tag += f"_{steps / 1e6:g}M"
     name = f"walkers_{short}_{algo}{tag}_seed{seed}"
@@ -601,6 +613,12 @@ def main() -> None:
         choices=["behaviour", "deterministic"],
         help="price the exploring episodes or noise-free ones (TD3-Lag: one per epoch; "
         "PPO-Lag: two per update)",
+    )
+    ap.add_argument(
+        "--budget-margin",
+        type=float,
+        default=0.0,
+        help="PPO-Lag: the price aims this fraction inside the budget",
     )
     ap.add_argument(
         "--campaign",
@@ -672,6 +690,7 @@ def main() -> None:
                     price=args.price,
                     price_policy=args.price_policy,
                     code_commit=started_at,
+                    budget_margin=args.budget_margin,
                     runs_dir=args.campaign,
                     stop_after_s=None
                     if args.stop_after_s is None
