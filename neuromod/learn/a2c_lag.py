@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from neuromod.learn.config import A2CLagConfig
-from neuromod.learn.lagrangian import priced_advantage
+from neuromod.learn.lagrangian import decision_advantage
 from neuromod.learn.networks import Actor, Critics
 from neuromod.learn.rollout import Batch
 from safety import Accountant
@@ -40,20 +40,13 @@ def update(
     """One actor step and one critic step on the whole rollout; returns the losses."""
     # The priced advantage: A = (A_r - sum_i lambda_i A_ci) / (1 + sum_i lambda_i), with A_r
     # standardised and each A_ci centred first (``normalize_advantages``).
-    mask = batch.decision
+    # With an event-triggered action, over its decisions only (``w``; None: all).
+    adv, w = decision_advantage(accountant, batch, cfg.normalize_advantages)
     logp, entropy = actor.log_prob_entropy(batch.obs, batch.actions)
-    if mask is None:
-        adv = priced_advantage(accountant, batch.advantages, cfg.normalize_advantages)
+    if w is None:
         policy_loss = -(logp * adv).mean()
         ent = entropy.mean()
     else:
-        # An event-triggered action: the policy gradient of the decisions only.
-        adv = torch.zeros(batch.size, device=batch.advantages.device)
-        if int(mask.sum()) > 1:
-            adv[mask] = priced_advantage(
-                accountant, batch.advantages[mask], cfg.normalize_advantages
-            )
-        w = mask.float()
         m = w.sum().clamp(min=1.0)
         policy_loss = -(logp * adv * w).sum() / m
         ent = (entropy * w).sum() / m

@@ -94,6 +94,23 @@ def make_accountant(cfg: LearnerConfig, budgets: dict[str, float]) -> Accountant
     )
 
 
+def decision_advantage(accountant: Accountant, batch: Any, normalize: bool) -> tuple[Any, Any]:
+    """``(advantage (B,), weight (B,) or None)`` for the actor: :func:`priced_advantage` over
+    the batch, or, where the env marks its decisions (``batch.decision``, an event-triggered
+    action), over the decisions only (standardised among them), 0 elsewhere, with the
+    decisions' 0/1 weight for the losses' means (the other transitions carry no policy
+    gradient)."""
+    import torch
+
+    mask = batch.decision
+    if mask is None:
+        return priced_advantage(accountant, batch.advantages, normalize), None
+    adv = torch.zeros(batch.size, device=batch.advantages.device)
+    if int(mask.sum()) > 1:
+        adv[mask] = priced_advantage(accountant, batch.advantages[mask], normalize)
+    return adv, mask.float()
+
+
 def priced_advantage(accountant: Accountant, advantages: Any, normalize: bool) -> Any:
     """The advantage the actor ascends: (A_r - sum_i lambda_i A_ci) / (1 + sum_i lambda_i).
 

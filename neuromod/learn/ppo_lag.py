@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from neuromod.learn.config import PPOLagConfig
-from neuromod.learn.lagrangian import priced_advantage
+from neuromod.learn.lagrangian import decision_advantage
 from neuromod.learn.networks import Actor, Critics
 from neuromod.learn.rollout import Batch
 from safety import Accountant
@@ -43,18 +43,8 @@ def update(
     """Several epochs of clipped-surrogate minibatch steps; returns the update's losses."""
     # The priced advantage: A = (A_r - sum_i lambda_i A_ci) / (1 + sum_i lambda_i), with A_r
     # standardised and each A_ci centred first (``normalize_advantages``).
-    mask = batch.decision
-    if mask is None:
-        adv = priced_advantage(accountant, batch.advantages, cfg.normalize_advantages)
-    else:
-        # An event-triggered action: the advantage of the decisions only, standardised among
-        # them; the other transitions carry no policy gradient (weight 0).
-        adv = torch.zeros(batch.size, device=batch.advantages.device)
-        if int(mask.sum()) > 1:
-            adv[mask] = priced_advantage(
-                accountant, batch.advantages[mask], cfg.normalize_advantages
-            )
-        weight = mask.float()
+    # With an event-triggered action, over its decisions only (``weight``; None: all).
+    adv, weight = decision_advantage(accountant, batch, cfg.normalize_advantages)
 
     n = batch.size
     mb_size = max(1, -(-n // cfg.num_minibatches))
@@ -74,7 +64,7 @@ def update(
             ratio = log_ratio.exp()
             a = adv[idx]
             surrogate = torch.min(ratio * a, ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef) * a)
-            if mask is None:
+            if weight is None:
                 policy_loss = -surrogate.mean()
                 ent = entropy.mean()
             else:
@@ -100,7 +90,7 @@ def update(
                 # Schulman's unbiased, positive KL estimate (k3): E[(rho - 1) - log rho].
                 k3 = (ratio - 1) - log_ratio
                 out = ((ratio - 1).abs() > cfg.clip_coef).float()
-                if mask is None:
+                if weight is None:
                     approx_kl, clipped = k3.mean(), out.mean()
                 else:
                     approx_kl, clipped = (k3 * w).sum() / m, (out * w).sum() / m
